@@ -1,0 +1,5 @@
+"""PREFORL: preference-based policy optimisation from sparse-reward offline datasets.
+
+The library has no Ray and no MLflow imports: trackers plug in through
+``preforl.logger.Logger`` and evaluation executors through ``preforl.evaluate.Executor``.
+"""

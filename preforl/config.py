@@ -1,0 +1,156 @@
+"""The run configuration: one frozen dataclass, one documented field per hyperparameter.
+
+Field names are the public hyperparameter names, used the same in ``--set name=value``, Ray
+search spaces and MLflow params. The paper's per-suite values live in ``preforl.suites``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from preforl.errors import ConfigError
+
+ALGOS = ("preforl", "bc", "cpl")
+OPERATORS = ("action", "state", "action+state")
+POLICIES = ("fixed_var", "gaussian")
+PRECISIONS = ("fp32", "bf16")
+
+
+def _doc(text: str, default: Any) -> Any:
+    return field(default=default, metadata={"help": text})
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    algo: str = _doc("preforl | bc | cpl (cpl contrasts D+ with D- segments)", "preforl")
+    sigma: float = _doc("action noise std as a fraction of the action range (0.01 = 1%)", 0.01)
+    lam: float = _doc("contrastive bias λ in (0, 1] that down-weights negatives (eq. 3)", 0.5)
+    k: int = _doc("representative segment length", 100)
+    window: int = _doc("contiguous window the k indices are drawn from (min(window, T))", 200)
+    ratio: float = _doc("degraded copies of D+ made once per operator (1, 5, 10) or inf = "
+                        "fresh negatives every batch", math.inf)
+    alpha: float = _doc("temperature α of A = α log π (eq. 2)", 0.1)
+    gamma: float = _doc("discount γ inside a segment", 1.0)
+    batch_size: int = _doc("preferred segments per gradient step", 64)
+    steps: int = _doc("gradient steps", 15000)
+    lr: float = _doc("Adam learning rate", 3e-4)
+    hidden: tuple[int, ...] = _doc("MLP hidden sizes, e.g. 1024,1024,1024", (1024, 1024, 1024))
+    operators: str = _doc("degradation operators: action | state | action+state", "action")
+    policy: str = _doc("fixed_var (log π = -|μ(s) - a|², CPL's form) | gaussian (learned std)",
+                       "fixed_var")
+    bc_coeff: float = _doc("weight of an added BC term (CPL's cpl_bc variant; 0 = off)", 0.0)
+    n_neighbors: int = _doc("neighbours searched by the state degrader", 10)
+    nprobe: int = _doc("IVF lists probed by the state degrader", 10)
+    margin: float = _doc("state degrader: neighbour score must be <= s - margin·|s|", 0.1)
+    seed: int = _doc("training seed (evaluation seeds are derived, disjoint from the data's)", 0)
+    eval_episodes: int = _doc("evaluation episodes per evaluation", 50)
+    eval_every: int = _doc("gradient steps between evaluations (0 = only at the end)", 0)
+    log_every: int = _doc("gradient steps between train-metric logs", 100)
+    checkpoint_every: int = _doc("gradient steps between checkpoints (0 = only at the end)", 1000)
+    precision: str = _doc("fp32 | bf16 (autocast; loss and log-probs stay fp32)", "fp32")
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.algo in ALGOS, f"algo must be one of {', '.join(ALGOS)}, got {self.algo!r}"),
+            (self.sigma > 0, f"sigma must be > 0 (a fraction of the action range, e.g. 0.01), "
+                             f"got {self.sigma}"),
+            (0 < self.lam <= 1, f"lam must be in (0, 1], got {self.lam}"),
+            (self.k >= 1, f"k must be >= 1, got {self.k}"),
+            (self.window >= self.k, f"window must be >= k (k={self.k}), got {self.window}"),
+            (self.ratio == math.inf or (self.ratio >= 1 and float(self.ratio).is_integer()),
+             f"ratio must be a positive integer or inf, got {self.ratio}"),
+            (self.alpha > 0, f"alpha must be > 0, got {self.alpha}"),
+            (0 < self.gamma <= 1, f"gamma must be in (0, 1], got {self.gamma}"),
+            (self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}"),
+            (self.steps >= 0, f"steps must be >= 0, got {self.steps}"),
+            (self.lr > 0, f"lr must be > 0, got {self.lr}"),
+            (len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
+             f"hidden must list positive layer sizes, e.g. 256,256, got {self.hidden}"),
+            (self.operators in OPERATORS,
+             f"operators must be one of {', '.join(OPERATORS)}, got {self.operators!r}"),
+            (self.policy in POLICIES,
+             f"policy must be one of {', '.join(POLICIES)}, got {self.policy!r}"),
+            (self.bc_coeff >= 0, f"bc_coeff must be >= 0, got {self.bc_coeff}"),
+            (self.n_neighbors >= 1, f"n_neighbors must be >= 1, got {self.n_neighbors}"),
+            (self.nprobe >= 1, f"nprobe must be >= 1, got {self.nprobe}"),
+            (self.margin >= 0, f"margin must be >= 0, got {self.margin}"),
+            (self.eval_episodes >= 0, f"eval_episodes must be >= 0, got {self.eval_episodes}"),
+            (self.eval_every >= 0, f"eval_every must be >= 0, got {self.eval_every}"),
+            (self.log_every >= 1, f"log_every must be >= 1, got {self.log_every}"),
+            (self.checkpoint_every >= 0,
+             f"checkpoint_every must be >= 0, got {self.checkpoint_every}"),
+            (self.precision in PRECISIONS,
+             f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ConfigError(message)
+
+    @property
+    def operator_list(self) -> tuple[str, ...]:
+        return tuple(self.operators.split("+"))
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_params(self) -> dict[str, Any]:
+        """Flat, printable values (hidden as '1024,1024', ratio inf as 'inf') for trackers."""
+        params = dataclasses.asdict(self)
+        params["hidden"] = ",".join(str(h) for h in self.hidden)
+        params["ratio"] = "inf" if self.ratio == math.inf else int(self.ratio)
+        return params
+
+    @classmethod
+    def from_values(cls, values: Mapping[str, Any]) -> TrainConfig:
+        """Builds a config from typed or string values (as from ``--set`` or ``to_params``)."""
+        unknown = sorted(set(values) - set(field_names()))
+        if unknown:
+            raise ConfigError(
+                f"unknown hyperparameter {', '.join(unknown)}; valid names: "
+                f"{', '.join(field_names())}"
+            )
+        return cls(**{name: parse_value(name, value) for name, value in values.items()})
+
+
+def field_names() -> list[str]:
+    return [f.name for f in dataclasses.fields(TrainConfig)]
+
+
+def field_help() -> dict[str, str]:
+    return {f.name: f.metadata["help"] for f in dataclasses.fields(TrainConfig)}
+
+
+def parse_value(name: str, value: Any) -> Any:
+    """Converts a string (or an already typed value) to the field's type."""
+    default = getattr(TrainConfig(), name)
+    if not isinstance(value, str):
+        return tuple(int(h) for h in value) if name == "hidden" else value
+    try:
+        if name == "hidden":
+            return tuple(int(h) for h in value.split(",") if h.strip())
+        if name == "ratio":
+            return math.inf if value.strip().lower() in ("inf", "infinity") else float(value)
+        if isinstance(default, bool):
+            return value.lower() in ("1", "true", "yes")
+        if isinstance(default, int):
+            return int(value)
+        if isinstance(default, float):
+            return float(value)
+    except ValueError:
+        raise ConfigError(f"{name}={value!r} is not a valid {type(default).__name__}") from None
+    return value
+
+
+def parse_assignments(assignments: Iterable[str]) -> dict[str, str]:
+    """Parses ``name=value`` strings (``--set``) into a dict; ``from_values`` checks the names."""
+    values: dict[str, str] = {}
+    for item in assignments:
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise ConfigError(f"--set expects name=value, got {item!r}")
+        values[name.strip()] = value.strip()
+    return values

@@ -1,0 +1,1 @@
+"""Offline datasets: trajectories, Minari storage and the generated suites."""
