@@ -1,0 +1,98 @@
+"""The PREFORL loss against an independent float64 reference (loops, no torch ops)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from preforl.loss import pair_logits, preforl_loss
+
+
+def reference_loss(logp_pos, logp_neg, alpha, gamma, lam, mask):
+    """Plain-python eq. 6: mean over pairs of -log(e^{S+} / (e^{S+} + e^{λ S-}))."""
+    batch, pairs, k = logp_neg.shape
+    total = 0.0
+    for b in range(batch):
+        s_pos = sum(gamma**t * alpha * logp_pos[b, t] for t in range(k) if mask[b, t])
+        for m in range(pairs):
+            s_neg = sum(gamma**t * alpha * logp_neg[b, m, t] for t in range(k) if mask[b, t])
+            total += -math.log(math.exp(s_pos) / (math.exp(s_pos) + math.exp(lam * s_neg)))
+    return total / (batch * pairs)
+
+
+def reference_grad_pos(logp_pos, logp_neg, alpha, gamma, lam, mask):
+    """d loss / d logp_pos[b, t] = -Σ_m σ(λ S⁻ - S⁺) γ^t α mask / (B M)."""
+    batch, pairs, k = logp_neg.shape
+    grad = np.zeros_like(logp_pos)
+    discount = gamma ** np.arange(k)
+    for b in range(batch):
+        s_pos = np.sum(discount * alpha * logp_pos[b] * mask[b])
+        for m in range(pairs):
+            s_neg = np.sum(discount * alpha * logp_neg[b, m] * mask[b])
+            weight = 1 / (1 + math.exp(-(lam * s_neg - s_pos)))
+            grad[b] -= weight * discount * alpha * mask[b] / (batch * pairs)
+    return grad
+
+
+@pytest.mark.parametrize("pairs", [1, 3])
+@pytest.mark.parametrize("gamma", [1.0, 0.9])
+def test_loss_matches_float64_reference_with_mask_and_many_negatives(pairs, gamma):
+    rng = np.random.default_rng(0)
+    batch, k, alpha, lam = 4, 7, 0.3, 0.5
+    logp_pos = rng.normal(-1, 2, (batch, k))
+    logp_neg = rng.normal(-3, 2, (batch, pairs, k))
+    mask = rng.random((batch, k)) > 0.3
+    mask[:, 0] = True
+    expected = reference_loss(logp_pos, logp_neg, alpha, gamma, lam, mask)
+
+    pos = torch.tensor(logp_pos, requires_grad=True)
+    neg = torch.tensor(logp_neg if pairs > 1 else logp_neg[:, 0], requires_grad=True)
+    loss = preforl_loss(pos, neg, alpha=alpha, gamma=gamma, lam=lam, mask=torch.tensor(mask))
+    assert loss.item() == pytest.approx(expected, rel=1e-12)
+
+    loss.backward()
+    np.testing.assert_allclose(pos.grad.numpy(),
+                               reference_grad_pos(logp_pos, logp_neg, alpha, gamma, lam, mask),
+                               rtol=1e-10, atol=1e-14)
+    assert torch.autograd.gradcheck(
+        lambda p, n: preforl_loss(p, n, alpha=alpha, gamma=gamma, lam=lam,
+                                  mask=torch.tensor(mask)),
+        (pos.detach().requires_grad_(), neg.detach().requires_grad_()))
+    # Masked steps get no gradient, on either side.
+    assert (pos.grad.numpy()[~mask] == 0).all()
+    neg_grad = neg.grad.numpy().reshape(batch, pairs, k)
+    assert (neg_grad[np.broadcast_to(~mask[:, None], neg_grad.shape)] == 0).all()
+
+
+def test_hand_checked_case():
+    # One pair, k=2, α=1, γ=0.5: S+ = -1 + 0.5·-2 = -2; S- = -4 + 0.5·-4 = -6; λ=0.5:
+    # loss = softplus(0.5·-6 - -2) = softplus(-1) = log(1 + e^-1).
+    pos = torch.tensor([[-1.0, -2.0]], dtype=torch.float64)
+    neg = torch.tensor([[-4.0, -4.0]], dtype=torch.float64)
+    loss = preforl_loss(pos, neg, alpha=1.0, gamma=0.5, lam=0.5)
+    assert loss.item() == pytest.approx(math.log1p(math.exp(-1)), rel=1e-14)
+
+
+def test_extreme_scores_are_finite():
+    pos = torch.full((2, 100), -1e4, dtype=torch.float32, requires_grad=True)
+    neg = torch.zeros((2, 2, 100))
+    loss = preforl_loss(pos, neg, alpha=1.0, gamma=1.0, lam=1.0)
+    loss.backward()
+    assert torch.isfinite(loss) and torch.isfinite(pos.grad).all()
+    assert loss.item() == pytest.approx(1e6, rel=1e-6)
+
+
+def test_cpl_negatives_use_their_own_mask():
+    pos = torch.tensor([[-1.0, -1.0, -1.0]], dtype=torch.float64)
+    neg = torch.tensor([[-2.0, -2.0, -100.0]], dtype=torch.float64)
+    mask = torch.tensor([[True, True, True]])
+    neg_mask = torch.tensor([[True, True, False]])
+    s_pos, s_neg, logits = pair_logits(pos, neg, alpha=1.0, gamma=1.0, lam=1.0, mask=mask,
+                                       neg_mask=neg_mask)
+    assert s_pos.item() == -3.0 and s_neg.item() == -4.0 and logits.item() == 1.0
+
+
+def test_shape_mismatch_is_an_error():
+    with pytest.raises(ValueError, match="logp_neg"):
+        preforl_loss(torch.zeros(2, 5), torch.zeros(3, 5), alpha=1, gamma=1, lam=1)
