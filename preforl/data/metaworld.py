@@ -1,0 +1,240 @@
+"""MetaWorld 3 (``-v3``) tasks: seeded environments and scripted-policy demonstration datasets.
+
+Environment. ``make_env(task)`` builds ``preforl/MetaWorld-v0`` (registered here, keyword ``task``):
+the task's ``-v3`` class with state observations (39-d float64, goal observable), 4-d actions in
+[-1, 1], 500 steps (``TimeLimit``). Success is ``info["success"]`` at *any* step; it can fall back
+to 0 after success.
+
+Seeding. ``gym.make("Meta-World/MT1", env_name=...)`` ignores ``reset(seed=...)``: each reset picks
+one of 50 task configurations (``rand_vec``) fixed at make time. Here ``reset(seed=s)`` reseeds the
+env's ``np_random`` with ``np.random.default_rng(s)`` and lets ``_get_state_rand_vec`` draw
+uniformly over ``_random_reset_space`` from it (MetaWorld's ``seeded_rand_vec`` path, which also
+serves the rejection loops of soccer, box-close, push-wall, stick-*, pick-place-wall); the draw is
+frozen again after reset. No ``reset_model`` of the 16 tasks uses other randomness, and the
+scripted policies are deterministic, so a scripted rollout is a function of ``s`` alone (the
+previous episodes and the global ``np.random`` state do not matter). ``reset()`` without a seed
+continues the current generator.
+
+Seeds. Demonstrations and evaluation use disjoint seed ranges, in blocks of ``SEED_BLOCK``:
+``demo_seeds(n, base_seed)`` = ``DEMO_SEED_BASE + base_seed*SEED_BLOCK + i`` (below
+``EVAL_SEED_BASE``), ``eval_seeds(n, seed)`` = ``EVAL_SEED_BASE + seed*SEED_BLOCK + i``. Datasets
+collected with different seeds share no episode; evaluation never replays a demo's start.
+
+Demonstrations. Scripted demos that stop at first success are mostly shorter than the trainer's
+segment length k=100 (median steps to first success 60-130 per task). Each demo therefore runs
+until first success and then ``hold_steps`` more steps (default 25) of the scripted policy, capped
+at 500 steps: length = steps-to-first-success + hold_steps. Demos with no success within 500 steps
+are kept with success=False (they form D-). The trainer masks segments of trajectories shorter
+than k. The policy gets a copy of each observation: some scripted policies edit it in place
+(door-open shifts the handle x by -0.05), which would corrupt the recorded states.
+
+Dataset ids encode every setting that changes the data:
+``metaworld/<task>/scripted-n<episodes>-s<seed>-h<hold_steps>-v0``. ``collect`` caches: an id
+already on disk is returned without rollouts.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import json
+import warnings
+from typing import Any
+
+import gymnasium as gym
+import metaworld
+import numpy as np
+from metaworld.policies import ENV_POLICY_MAP
+from tqdm.auto import tqdm
+
+from preforl.data.minari_store import (
+    EpisodeRecord,
+    dataset_exists,
+    load_trajectories,
+    success_from_infos,
+    write_dataset,
+)
+from preforl.data.trajectories import DatasetError, TrajectoryDataset
+
+ENV_ID = "preforl/MetaWorld-v0"
+MAX_EPISODE_STEPS = 500
+HOLD_STEPS = 25
+DEMO_SEED_BASE = 0
+EVAL_SEED_BASE = 1_000_000
+SEED_BLOCK = 10_000
+TASKS: tuple[str, ...] = (
+    "hammer", "peg-insert-side", "peg-unplug-side", "soccer", "window-open", "sweep",
+    "disassemble", "box-close", "lever-pull", "drawer-open", "push-wall", "button-press",
+    "stick-push", "stick-pull", "pick-place-wall", "door-open",
+)
+
+
+def env_name(task: str) -> str:
+    """``door-open`` -> ``door-open-v3``; unknown tasks raise ``DatasetError`` listing TASKS."""
+    if task not in TASKS:
+        raise DatasetError(f"unknown MetaWorld task {task!r}; valid tasks: {', '.join(TASKS)}")
+    return f"{task}-v3"
+
+
+class SeededReset(gym.Wrapper):
+    """``reset(seed=s)`` draws the task configuration from ``np.random.default_rng(s)``."""
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        base = self.env.unwrapped
+        if seed is not None:
+            base.np_random = np.random.default_rng(int(seed))
+        base._freeze_rand_vec = False
+        base.seeded_rand_vec = True
+        try:
+            return self.env.reset()
+        finally:
+            base._freeze_rand_vec = True  # the drawn configuration stays in _last_rand_vec
+
+
+def make_seeded_env(
+    task: str,
+    render_mode: str | None = None,
+    camera_name: str | None = None,
+    camera_id: int | None = None,
+    width: int = 480,
+    height: int = 480,
+) -> gym.Env:
+    """Entry point of ``preforl/MetaWorld-v0`` (no TimeLimit; ``gym.make`` adds it)."""
+    base = metaworld.ALL_V3_ENVIRONMENTS[env_name(task)](
+        render_mode=render_mode, camera_name=camera_name, camera_id=camera_id,
+        width=width, height=height,
+    )
+    base._partially_observable = False  # goal observable, as in MT1/MT50
+    del base.sawyer_observation_space  # cached for the goal-hidden space at construction
+    base.observation_space = base.sawyer_observation_space
+    base._set_task_called = True
+    return SeededReset(base)
+
+
+if ENV_ID not in gym.registry:
+    gym.register(ENV_ID, entry_point="preforl.data.metaworld:make_seeded_env",
+                 max_episode_steps=MAX_EPISODE_STEPS)
+
+
+def make_env(task: str, render_mode: str | None = None, **kwargs: Any) -> gym.Env:
+    """A seeded MetaWorld env for ``task`` (see the module docstring)."""
+    env_name(task)
+    return gym.make(ENV_ID, task=task, render_mode=render_mode, **kwargs)
+
+
+def _seed_block(base: int, block: int, n: int, limit: int | None) -> list[int]:
+    if n < 0 or n > SEED_BLOCK or block < 0:
+        raise ValueError(f"need 0 <= n <= {SEED_BLOCK} and a seed >= 0, got n={n}, seed={block}")
+    start = base + block * SEED_BLOCK
+    if limit is not None and start + n > limit:
+        raise ValueError(f"seed {block} is past the demonstration seed range")
+    return list(range(start, start + n))
+
+
+def demo_seeds(n: int, base_seed: int = 0) -> list[int]:
+    """Reset seeds of the ``n`` demonstrations of a dataset collected with ``base_seed``."""
+    return _seed_block(DEMO_SEED_BASE, base_seed, n, EVAL_SEED_BASE)
+
+
+def eval_seeds(n: int, seed: int = 0) -> list[int]:
+    """Reset seeds of ``n`` evaluation episodes for run seed ``seed``; disjoint from demos."""
+    return _seed_block(EVAL_SEED_BASE, seed, n, None)
+
+
+def scripted_episode(
+    env: gym.Env, policy: Any, seed: int, hold_steps: int = HOLD_STEPS
+) -> EpisodeRecord:
+    """One scripted demo: until first success + ``hold_steps`` steps, at most the time limit."""
+    obs, _ = env.reset(seed=seed)
+    observations, actions, rewards, terms, truncs = [obs], [], [], [], []
+    infos: dict[str, list] = {}
+    stop_at = None
+    low, high = env.action_space.low, env.action_space.high
+    while True:
+        # copy: some scripted policies edit the observation in place (door-open: pos[0] -= 0.05)
+        action = np.clip(policy.get_action(obs.copy()), low, high).astype(np.float32)
+        obs, reward, terminated, truncated, info = env.step(action)
+        observations.append(obs)
+        actions.append(action)
+        rewards.append(float(reward))
+        for key, value in info.items():
+            infos.setdefault(key, []).append(value)
+        if stop_at is None and info["success"]:
+            stop_at = len(actions) + hold_steps
+        done = stop_at is not None and len(actions) >= stop_at
+        terms.append(bool(terminated))
+        truncs.append(bool(truncated) or (done and not terminated))
+        if terminated or truncated or done:
+            break
+    info_arrays = {k: np.asarray(v, dtype=bool if k == "success" else None)
+                   for k, v in infos.items()}
+    return EpisodeRecord(np.asarray(observations), np.asarray(actions), np.asarray(rewards),
+                         np.asarray(terms), np.asarray(truncs), info_arrays, seed)
+
+
+def dataset_id(task: str, episodes: int = 50, seed: int = 0, hold_steps: int = HOLD_STEPS) -> str:
+    env_name(task)
+    return f"metaworld/{task}/scripted-n{episodes}-s{seed}-h{hold_steps}-v0"
+
+
+def collect_hint(task: str, episodes: int = 50, seed: int = 0,
+                 hold_steps: int = HOLD_STEPS) -> str:
+    """The command that creates ``dataset_id(task, episodes, seed, hold_steps)``."""
+    hint = f"python -m preforl collect --suite metaworld --task {task} --episodes {episodes}"
+    if seed != 0 or hold_steps != HOLD_STEPS:
+        hint += (f" (or in Python: preforl.data.metaworld.collect({task!r}, {episodes}, "
+                 f"seed={seed}, hold_steps={hold_steps}))")
+    return hint
+
+
+def collect(
+    task: str,
+    episodes: int = 50,
+    *,
+    seed: int = 0,
+    hold_steps: int = HOLD_STEPS,
+    progress: bool = True,
+) -> str:
+    """Collects scripted demos as a Minari dataset (cached) and returns its id."""
+    name = env_name(task)
+    if episodes < 1 or hold_steps < 0:
+        raise ValueError(f"need episodes >= 1 and hold_steps >= 0, got {episodes}, {hold_steps}")
+    did = dataset_id(task, episodes, seed, hold_steps)
+    if dataset_exists(did):
+        return did
+    seeds = demo_seeds(episodes, seed)
+    env = make_env(task)
+    policy = ENV_POLICY_MAP[name]()
+    records, n_success = [], 0
+    try:
+        with warnings.catch_warnings():  # the scripted policies warn about their gains
+            warnings.filterwarnings("ignore", message="Constant.*too high")
+            bar = tqdm(seeds, desc=f"collect {task}", unit="ep", disable=not progress)
+            for s in bar:
+                records.append(scripted_episode(env, policy, s, hold_steps))
+                n_success += bool(records[-1].infos["success"].any())
+                bar.set_postfix(success=n_success)
+        write_dataset(
+            did, records, env_id=ENV_ID, env_kwargs={"task": task},
+            observation_space=env.observation_space, action_space=env.action_space,
+            description=(f"MetaWorld {name} demonstrations of metaworld's scripted policy, "
+                         f"{episodes} episodes from reset seeds {seeds[0]}..{seeds[-1]}, recorded "
+                         f"to first success + {hold_steps} steps (max {MAX_EPISODE_STEPS}); "
+                         f"failed demos kept. Success = any infos['success']."),
+            algorithm_name=f"metaworld.policies.ENV_POLICY_MAP[{name!r}]",
+            requirements=[f"metaworld=={importlib.metadata.version('metaworld')}",
+                          f"mujoco=={importlib.metadata.version('mujoco')}"],
+            extra_metadata={"task": task, "hold_steps": hold_steps, "seed": seed,
+                            "reset_seeds": json.dumps(seeds), "scripted_success": n_success},
+        )
+    finally:
+        env.close()
+    return did
+
+
+def load(task: str, episodes: int = 50, seed: int = 0,
+         hold_steps: int = HOLD_STEPS) -> TrajectoryDataset:
+    """The collected dataset as a ``TrajectoryDataset``; missing -> ``DatasetError`` with hint."""
+    return load_trajectories(dataset_id(task, episodes, seed, hold_steps), success_from_infos,
+                             missing_hint=collect_hint(task, episodes, seed, hold_steps))
