@@ -1,0 +1,139 @@
+"""Times the real trainer step (segment sampling, degradation, forward, backward, Adam) and
+compares it with this machine's measured matmul peak.
+
+    python benchmarks/train_step.py                      # MetaWorld and Adroit sizes, fp32+bf16
+    python benchmarks/train_step.py --obs-dim 39 --act-dim 4 --hidden 1024,1024,1024 \
+        --batch-size 64 --k 100 --precision bf16 --json  # one setting; JSON on the last line
+
+FLOPs are the step's necessary matmul work: forward 2·N·Σ(in·out) over the layers for the
+N = batch·k positive states (one pass serves every negative), backward twice that minus the
+input gradient of the first layer, which nothing needs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from preforl.config import TrainConfig  # noqa: E402
+from preforl.data.trajectories import Episode, TrajectoryDataset  # noqa: E402
+from preforl.trainer import Trainer  # noqa: E402
+
+PRESETS = {  # the paper's sizes (Tables 10 and 11)
+    "metaworld": dict(obs_dim=39, act_dim=4, hidden=(1024, 1024, 1024), batch_size=64, k=100,
+                      operators="action", trajectories=50, failures=0),
+    "adroit": dict(obs_dim=39, act_dim=28, hidden=(1024, 1024, 1024), batch_size=20, k=64,
+                   operators="action+state", trajectories=100, failures=100),
+}
+
+
+def synthetic_dataset(obs_dim: int, act_dim: int, trajectories: int, failures: int,
+                      length: int = 200) -> TrajectoryDataset:
+    rng = np.random.default_rng(0)
+    episodes = []
+    for i in range(trajectories + failures):
+        obs = np.cumsum(rng.normal(0, 0.1, (length, obs_dim)), axis=0)
+        actions = rng.uniform(-1, 1, (length, act_dim))
+        episodes.append(Episode(obs, actions, rng.random(length), success=i < trajectories))
+    return TrajectoryDataset.from_episodes(episodes, -np.ones(act_dim), np.ones(act_dim), "bench")
+
+
+def step_flops(obs_dim: int, act_dim: int, hidden: tuple[int, ...], states: int) -> float:
+    sizes = [obs_dim, *hidden, act_dim]
+    forward = sum(2 * states * a * b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
+    return 3 * forward - 2 * states * sizes[0] * sizes[1]
+
+
+def matmul_peak(dtype: torch.dtype, size: int = 2048, seconds: float = 2.0) -> float:
+    """Best FLOP/s of a square matmul over a few timed bursts."""
+    a = torch.randn(size, size).to(dtype)
+    b = torch.randn(size, size).to(dtype)
+    for _ in range(3):
+        a @ b
+    best = 0.0
+    deadline = time.perf_counter() + seconds
+    while time.perf_counter() < deadline:
+        start = time.perf_counter()
+        for _ in range(5):
+            a @ b
+        best = max(best, 5 * 2 * size**3 / (time.perf_counter() - start))
+    return best
+
+
+def time_steps(trainer: Trainer, warmup: int, seconds: float) -> float:
+    for _ in range(warmup):
+        trainer.train_step()
+    count, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds or count < 5:
+        trainer.train_step()
+        count += 1
+    return count / (time.perf_counter() - start)
+
+
+def bench(obs_dim: int, act_dim: int, hidden: tuple[int, ...], batch_size: int, k: int,
+          precision: str, operators: str = "action", trajectories: int = 50, failures: int = 0,
+          seconds: float = 10.0, peaks: dict[str, float] | None = None) -> dict:
+    dataset = synthetic_dataset(obs_dim, act_dim, trajectories, failures)
+    config = TrainConfig(hidden=hidden, batch_size=batch_size, k=k, window=max(k, 200),
+                         precision=precision, operators=operators, eval_episodes=0)
+    trainer = Trainer(config, dataset, device="cpu")
+    steps_per_s = time_steps(trainer, warmup=5, seconds=seconds)
+    flops = step_flops(obs_dim, act_dim, hidden, batch_size * k)
+    peaks = peaks or {}
+    peak = peaks.get(precision) or matmul_peak(torch.bfloat16 if precision == "bf16"
+                                               else torch.float32)
+    return {"obs_dim": obs_dim, "act_dim": act_dim, "hidden": list(hidden),
+            "batch_size": batch_size, "k": k, "precision": precision, "operators": operators,
+            "threads": torch.get_num_threads(), "steps_per_s": steps_per_s,
+            "flops_per_step": flops, "achieved_flops": flops * steps_per_s, "peak_flops": peak,
+            "fraction_of_peak": flops * steps_per_s / peak}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--obs-dim", type=int)
+    parser.add_argument("--act-dim", type=int)
+    parser.add_argument("--hidden", type=lambda s: tuple(int(h) for h in s.split(",")))
+    parser.add_argument("--batch-size", type=int)
+    parser.add_argument("--k", type=int)
+    parser.add_argument("--precision", choices=("fp32", "bf16"))
+    parser.add_argument("--operators", choices=("action", "state", "action+state"))
+    parser.add_argument("--preset", choices=tuple(PRESETS), default="metaworld",
+                        help="sizes not given on the command line come from this preset")
+    parser.add_argument("--seconds", type=float, default=10.0, help="timed seconds per setting")
+    parser.add_argument("--json", action="store_true", help="one JSON object on the last line")
+    args = parser.parse_args()
+
+    given = {name: getattr(args, name) for name in
+             ("obs_dim", "act_dim", "hidden", "batch_size", "k", "operators")
+             if getattr(args, name) is not None}
+    single = bool(given) or args.precision is not None or args.json
+    peaks = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
+    print(f"matmul peak ({torch.get_num_threads()} threads): fp32 {peaks['fp32'] / 1e9:.0f} "
+          f"GFLOP/s, bf16 {peaks['bf16'] / 1e9:.0f} GFLOP/s")
+    settings = ([(args.preset, args.precision or "bf16")] if single else
+                [(p, prec) for p in PRESETS for prec in ("fp32", "bf16")])
+    results = []
+    for preset, precision in settings:
+        sizes = {**PRESETS[preset], **given}
+        result = bench(precision=precision, seconds=args.seconds, peaks=peaks, **sizes)
+        result["fp32_peak_flops"], result["bf16_peak_flops"] = peaks["fp32"], peaks["bf16"]
+        results.append(result)
+        print(f"{preset:>9} {precision}: {result['steps_per_s']:7.2f} steps/s  "
+              f"{result['flops_per_step'] / 1e9:6.1f} GFLOP/step  "
+              f"{result['achieved_flops'] / 1e9:6.0f} GFLOP/s = "
+              f"{100 * result['fraction_of_peak']:4.1f}% of the {precision} peak")
+    if args.json:
+        print(json.dumps(results[0] if len(results) == 1 else results))
+
+
+if __name__ == "__main__":
+    main()

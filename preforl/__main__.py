@@ -1,0 +1,109 @@
+"""Command line: ``python -m preforl train|collect|evaluate|suites``.
+
+Bad input exits with status 2 and one line that names the problem and the fix.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from preforl.config import field_help, parse_assignments
+from preforl.errors import PreforlError
+from preforl.suites import PROFILES, SUITES, get_suite
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        return args.command(args)
+    except PreforlError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted; run the same command again to resume from the last checkpoint",
+              file=sys.stderr)
+        return 130
+
+
+def _train(args: argparse.Namespace) -> int:
+    from preforl.run import set_threads, train_run
+
+    suite = get_suite(args.suite)
+    suite.check_task(args.task)
+    config = suite.config(args.profile, algo=args.algo, seed=args.seed,
+                          **parse_assignments(args.set))
+    out = args.out or Path("runs") / "train" / suite.name / args.task / f"{args.algo}-seed{args.seed}"
+    set_threads(args.threads)
+    result = train_run(suite, args.task, config, out, device=args.device,
+                       progress=not args.no_progress)
+    print(json.dumps({"out": str(out), "eval": result["eval"]}))
+    return 0
+
+
+def _collect(args: argparse.Namespace) -> int:
+    suite = get_suite(args.suite)
+    suite.check_task(args.task)
+    if suite.collect is None:
+        raise PreforlError(f"suite {suite.name} uses published datasets; nothing to collect")
+    dataset_id = suite.collect(args.task, episodes=args.episodes, seed=args.seed)
+    print(dataset_id)
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from preforl.run import evaluate_saved_run
+
+    print(json.dumps(evaluate_saved_run(args.run, episodes=args.episodes)))
+    return 0
+
+
+def _suites(args: argparse.Namespace) -> int:
+    for suite in SUITES.values():
+        print(f"{suite.name} {len(suite.tasks)} {' '.join(suite.tasks)}")
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m preforl", description=__doc__)
+    commands = parser.add_subparsers(required=True, metavar="COMMAND")
+
+    train = commands.add_parser("train", help="train, evaluate and write DIR/result.json",
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="hyperparameters for --set:\n" + "\n".join(
+                                    f"  {name:<17}{text}" for name, text in field_help().items()))
+    train.add_argument("--suite", required=True, help=f"one of {', '.join(SUITES)}")
+    train.add_argument("--task", required=True, help="a task of the suite (see `suites`)")
+    train.add_argument("--algo", default="preforl", help="preforl | bc | cpl")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--profile", default="paper", choices=PROFILES)
+    train.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                       help="override a hyperparameter (repeatable)")
+    train.add_argument("--out", help="run directory (default runs/train/SUITE/TASK/ALGO-seedN); "
+                                     "an unfinished run there is resumed")
+    train.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    train.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
+    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    train.set_defaults(command=_train)
+
+    collect = commands.add_parser("collect", help="generate and cache a suite's dataset")
+    collect.add_argument("--suite", required=True)
+    collect.add_argument("--task", required=True)
+    collect.add_argument("--episodes", type=int, default=50)
+    collect.add_argument("--seed", type=int, default=0, help="first demonstration seed")
+    collect.set_defaults(command=_collect)
+
+    evaluate = commands.add_parser("evaluate", help="evaluate a finished run's checkpoint")
+    evaluate.add_argument("--run", required=True, help="the run directory of `train`")
+    evaluate.add_argument("--episodes", type=int, help="default: the run's eval_episodes")
+    evaluate.set_defaults(command=_evaluate)
+
+    suites = commands.add_parser("suites", help="list suites and their tasks")
+    suites.set_defaults(command=_suites)
+    return parser
+
+
+if __name__ == "__main__":
+    sys.exit(main())

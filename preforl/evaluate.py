@@ -1,0 +1,131 @@
+"""Rollout evaluation: N episodes on a batch of environments stepped in lockstep, with one
+batched policy call per step, behind an executor protocol so episodes can be fanned out.
+
+An ``EvalJob`` is plain data (a picklable env factory, the policy's weights, the episode
+seeds), so any executor that can ship a function and its argument can run it: the local one
+here runs jobs in-process; the sweep service's Ray executor runs them as Ray tasks.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from preforl.policy import MLPPolicy
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    seed: int
+    episode_return: float
+    success: bool  # the env's info["success"] at any step
+    length: int
+
+
+@dataclass(frozen=True)
+class PolicySnapshot:
+    """A CPU copy of a policy's constructor arguments and weights, cheap to pickle."""
+
+    init_args: dict[str, Any]
+    weights: dict[str, torch.Tensor]
+
+    @classmethod
+    def of(cls, policy: MLPPolicy) -> PolicySnapshot:
+        weights = {name: value.detach().cpu().clone() for name, value in
+                   policy.state_dict().items()}
+        return cls(dict(policy.init_args), weights)
+
+    def build(self) -> MLPPolicy:
+        policy = MLPPolicy(**self.init_args)
+        policy.load_state_dict(self.weights)
+        return policy.eval()
+
+
+@dataclass(frozen=True)
+class EvalJob:
+    make_env: Callable[[], gym.Env]  # picklable (a module-level function or a partial of one)
+    policy: PolicySnapshot
+    seeds: tuple[int, ...]
+    num_envs: int = 10  # environments stepped in lockstep
+    stop_on_success: bool = False  # end an episode at its first success (score is unchanged)
+
+
+class Executor(Protocol):
+    def map(self, fn: Callable[[EvalJob], list[EpisodeRecord]],
+            jobs: Sequence[EvalJob]) -> list[list[EpisodeRecord]]: ...
+
+
+class LocalExecutor:
+    """Runs the jobs one after another in this process."""
+
+    def map(self, fn: Callable[[EvalJob], list[EpisodeRecord]],
+            jobs: Sequence[EvalJob]) -> list[list[EpisodeRecord]]:
+        return [fn(job) for job in jobs]
+
+
+def evaluate_policy(
+    policy: MLPPolicy,
+    make_env: Callable[[], gym.Env],
+    seeds: Sequence[int],
+    *,
+    executor: Executor | None = None,
+    jobs: int = 1,
+    num_envs: int = 10,
+    stop_on_success: bool = False,
+) -> list[EpisodeRecord]:
+    """Runs one episode per seed, split into ``jobs`` jobs for the executor; records come back
+    in seed order."""
+    snapshot = PolicySnapshot.of(policy)
+    chunks = [tuple(int(s) for s in chunk) for chunk in np.array_split(np.asarray(seeds), jobs)
+              if len(chunk)]
+    batch = [EvalJob(make_env, snapshot, chunk, num_envs, stop_on_success) for chunk in chunks]
+    results = (executor or LocalExecutor()).map(run_episodes, batch)
+    return [record for records in results for record in records]
+
+
+def run_episodes(job: EvalJob) -> list[EpisodeRecord]:
+    """Plays ``job.seeds`` on up to ``job.num_envs`` envs at once; a finished env is reset
+    with the next seed, so the policy always sees a full batch while seeds remain."""
+    policy = job.policy.build()
+    pending = list(job.seeds)
+    envs = [job.make_env() for _ in range(min(job.num_envs, len(pending)))]
+    slots: list[dict[str, Any] | None] = [None] * len(envs)
+    observations: list[np.ndarray | None] = [None] * len(envs)
+    records: dict[int, EpisodeRecord] = {}
+    order = {seed: i for i, seed in enumerate(job.seeds)}
+    try:
+        for i, env in enumerate(envs):
+            slots[i], observations[i] = _start(env, pending.pop(0))
+        while any(slot is not None for slot in slots):
+            active = [i for i, slot in enumerate(slots) if slot is not None]
+            batch = torch.as_tensor(np.stack([observations[i] for i in active]),
+                                    dtype=torch.float32)
+            with torch.no_grad():
+                actions = policy.act(batch).numpy()
+            for i, action in zip(active, actions, strict=True):
+                slot = slots[i]
+                assert slot is not None
+                obs, reward, terminated, truncated, info = envs[i].step(action)
+                slot["return"] += float(reward)
+                slot["length"] += 1
+                slot["success"] = slot["success"] or bool(info.get("success", False))
+                observations[i] = obs
+                if terminated or truncated or (job.stop_on_success and slot["success"]):
+                    records[slot["seed"]] = EpisodeRecord(slot["seed"], slot["return"],
+                                                          slot["success"], slot["length"])
+                    slots[i], observations[i] = (_start(envs[i], pending.pop(0)) if pending
+                                                 else (None, None))
+    finally:
+        for env in envs:
+            env.close()
+    return sorted(records.values(), key=lambda record: order[record.seed])
+
+
+def _start(env: gym.Env, seed: int) -> tuple[dict[str, Any], np.ndarray]:
+    obs, _ = env.reset(seed=seed)
+    return {"seed": seed, "return": 0.0, "length": 0, "success": False}, obs

@@ -1,0 +1,89 @@
+"""MLP policies π(a|s) with the two log-prob parameterisations the loss can use.
+
+- ``fixed_var`` (CPL's reference form): log π(a|s) = -‖μ(s) - a‖², no learned std. This is a
+  Gaussian with variance 1/2 per dimension, without its normaliser; BC under it is MSE.
+- ``gaussian``: a state-dependent, clamped log-std; log π is the full Gaussian log-density and
+  BC is the negative log-likelihood.
+
+With λ < 1 the PREFORL loss is not invariant to the log-prob normaliser, so this choice changes
+what the method learns (see DESIGN.md). The mean is tanh-bounded to the action range. One
+forward pass gives (μ, log σ) for a batch of states; ``log_prob`` then scores any number of
+candidate actions per state, so every degraded copy of a segment reuses the positive's pass.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+FIXED_VAR_STD = math.sqrt(0.5)  # the std implied by log π = -‖μ - a‖²
+
+
+class MLPPolicy(nn.Module):
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden: Sequence[int],
+        *,
+        kind: str,
+        action_low: torch.Tensor,
+        action_high: torch.Tensor,
+    ) -> None:
+        super().__init__()
+        self.init_args = {"obs_dim": obs_dim, "act_dim": act_dim, "hidden": tuple(hidden),
+                          "kind": kind, "action_low": action_low, "action_high": action_high}
+        if kind not in ("fixed_var", "gaussian"):
+            raise ValueError(f"policy kind must be fixed_var or gaussian, got {kind!r}")
+        self.kind = kind
+        self.act_dim = act_dim
+        layers: list[nn.Module] = []
+        width = obs_dim
+        for size in hidden:
+            layers += [nn.Linear(width, size), nn.ReLU()]
+            width = size
+        outputs = act_dim * (2 if kind == "gaussian" else 1)
+        layers.append(nn.Linear(width, outputs))
+        self.net = nn.Sequential(*layers)
+        low = torch.as_tensor(action_low, dtype=torch.float32)
+        high = torch.as_tensor(action_high, dtype=torch.float32)
+        self.register_buffer("action_center", (high + low) / 2)
+        self.register_buffer("action_half_range", (high - low) / 2)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Returns (mean, log_std) in fp32; log_std is None for ``fixed_var``."""
+        out = self.net(obs).float()
+        raw_mean = out[..., : self.act_dim]
+        mean = self.action_center + self.action_half_range * torch.tanh(raw_mean)
+        if self.kind == "fixed_var":
+            return mean, None
+        log_std = out[..., self.act_dim :].clamp(LOG_STD_MIN, LOG_STD_MAX)
+        return mean, log_std
+
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        """The deterministic action used in evaluation: the mean."""
+        return self.forward(obs)[0]
+
+
+def log_prob(mean: torch.Tensor, log_std: torch.Tensor | None, actions: torch.Tensor) -> torch.Tensor:
+    """log π(a|s) summed over action dimensions, in fp32.
+
+    mean, log_std (..., A); actions broadcastable to them with extra leading dims, e.g. mean
+    (B, 1, k, A) against actions (B, M, k, A).
+    """
+    diff = actions.float() - mean
+    if log_std is None:
+        return -(diff * diff).sum(-1)
+    z = diff * torch.exp(-log_std)
+    return (-0.5 * z * z - log_std).sum(-1) - 0.5 * math.log(2 * math.pi) * diff.shape[-1]
+
+
+def policy_std(log_std: torch.Tensor | None) -> torch.Tensor:
+    """Per-dimension std, the fixed one for ``fixed_var``."""
+    if log_std is None:
+        return torch.tensor(FIXED_VAR_STD)
+    return log_std.exp()

@@ -1,0 +1,147 @@
+"""One run end to end: suite + task + config -> dataset -> trainer -> evaluation -> result.
+
+Shared by ``python -m preforl train`` and the sweep service's trainable. The run directory
+holds ``checkpoint.pt`` (resumed automatically when present), ``metrics.jsonl`` and
+``result.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from preforl.config import TrainConfig
+from preforl.data.trajectories import TrajectoryDataset
+from preforl.errors import PreforlError
+from preforl.evaluate import Executor, evaluate_policy
+from preforl.logger import JsonlLogger, Logger
+from preforl.policy import MLPPolicy
+from preforl.suites import Suite
+from preforl.trainer import Trainer
+
+CHECKPOINT = "checkpoint.pt"
+RESULT = "result.json"
+
+
+def prepare_output_dir(out: str | Path) -> Path:
+    """Creates ``out`` and checks it is writable before any work is done."""
+    path = Path(out)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as error:
+        raise PreforlError(
+            f"cannot write to output directory {str(path)!r} ({error.strerror}); pass a writable "
+            f"--out DIR"
+        ) from None
+    return path
+
+
+def load_dataset(suite: Suite, task: str, *, collect_missing: bool = True) -> TrajectoryDataset:
+    """The task's dataset; a generated suite's dataset is generated (and cached) if missing."""
+    if suite.collect is not None and collect_missing:
+        suite.collect(task)  # returns at once when the dataset is cached
+    return suite.load_dataset(task)
+
+
+def evaluator(suite: Suite, task: str, config: TrainConfig, executor: Executor | None = None,
+              jobs: int = 1):
+    """``policy -> eval metrics`` for the trainer: the suite's score on fixed episode seeds."""
+    seeds = suite.eval_seeds(task, config.seed, config.eval_episodes)
+    make_env = suite.env_factory(task)
+
+    def evaluate(policy: MLPPolicy) -> dict[str, float]:
+        records = evaluate_policy(policy, make_env, seeds, executor=executor, jobs=jobs,
+                                  stop_on_success=suite.stop_on_success)
+        return suite.score(records)
+
+    return evaluate
+
+
+def train_run(
+    suite: Suite,
+    task: str,
+    config: TrainConfig,
+    out: str | Path,
+    *,
+    dataset: TrajectoryDataset | None = None,
+    logger: Logger | None = None,
+    executor: Executor | None = None,
+    eval_jobs: int = 1,
+    device: str = "auto",
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Trains (resuming from ``out/checkpoint.pt`` if there is one), evaluates, writes and
+    returns ``result.json``'s content."""
+    suite.check_task(task)
+    out = prepare_output_dir(out)
+    finished = out / RESULT
+    if finished.exists():
+        previous = json.loads(finished.read_text())
+        if previous["config"] == config.to_params() and previous["steps"] == config.steps:
+            return previous  # this exact run already finished
+    checkpoint = out / CHECKPOINT
+    resume_step: int | None = None
+    started = time.perf_counter()
+    dataset = dataset or load_dataset(suite, task)
+    trainer = Trainer(config, dataset, device=device)
+    if checkpoint.exists():
+        try:
+            trainer.load(checkpoint)
+        except ValueError as error:
+            raise PreforlError(f"{checkpoint} does not match this run: {error}; use another "
+                               f"--out or delete the directory to start over") from None
+        resume_step = trainer.step
+    trainer.logger = logger or JsonlLogger(out / "metrics.jsonl", resume_from=resume_step)
+    trainer.logger.log_params({**config.to_params(), "dataset_id": dataset.dataset_id,
+                               "suite": suite.name, "task": task})
+    evaluate = evaluator(suite, task, config, executor, eval_jobs) if config.eval_episodes else None
+    summary = trainer.fit(evaluate=evaluate, checkpoint_path=checkpoint, progress=progress)
+    result = {
+        "suite": suite.name,
+        "task": task,
+        "dataset_id": dataset.dataset_id,
+        "config": config.to_params(),
+        "steps": trainer.step,
+        "resumed_from": resume_step,
+        "seconds": time.perf_counter() - started,
+        "train": {k.removeprefix("train/"): v for k, v in summary.items() if k.startswith("train/")},
+        "eval": {k.removeprefix("eval/"): v for k, v in summary.items() if k.startswith("eval/")},
+    }
+    tmp = out / (RESULT + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2) + "\n")
+    os.replace(tmp, out / RESULT)
+    trainer.logger.log_artifact(out / RESULT)
+    return result
+
+
+def evaluate_saved_run(run_dir: str | Path, *, episodes: int | None = None) -> dict[str, float]:
+    """Re-evaluates the policy saved in a run directory of ``train_run``."""
+    from preforl.suites import get_suite
+
+    run_dir = Path(run_dir)
+    if not (run_dir / RESULT).exists() or not (run_dir / CHECKPOINT).exists():
+        raise PreforlError(f"{run_dir} holds no finished run ({RESULT} and {CHECKPOINT}); pass "
+                           f"the --out directory of a `train` run")
+    result = json.loads((run_dir / RESULT).read_text())
+    suite = get_suite(result["suite"])
+    config = TrainConfig.from_values(result["config"])
+    if episodes is not None:
+        config = config.replace(eval_episodes=episodes)
+    state = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=False)
+    policy = MLPPolicy(**state["policy_init"])
+    policy.load_state_dict(state["policy"])
+    return evaluator(suite, result["task"], config)(policy.eval())
+
+
+def set_threads(threads: int | None) -> None:
+    """Torch intra-op threads; a sweep sets them to the trial's CPUs."""
+    if threads:
+        torch.set_num_threads(threads)

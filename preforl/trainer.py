@@ -1,0 +1,217 @@
+"""One training run: config + dataset -> fitted policy, metrics and checkpoints.
+
+Implements Algorithm 1 (PREFORL, loss eq. 6), the CPL baseline (eq. 3 with D- negatives) and
+BC (maximum likelihood on D+; MSE under ``fixed_var``). The trainer knows nothing of Ray or
+MLflow: it writes to a ``Logger`` and calls an optional ``evaluate(policy) -> metrics``.
+
+A checkpoint holds the policy, the optimizer, the step and every RNG state, so a run stopped
+at step N and resumed reproduces the uninterrupted run exactly (bit for bit on CPU in fp32).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from contextlib import nullcontext
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from preforl.config import TrainConfig
+from preforl.data.trajectories import TrajectoryDataset
+from preforl.logger import Logger, NullLogger
+from preforl.loss import pair_logits
+from preforl.pairs import PairBatch, PairSampler
+from preforl.policy import MLPPolicy, log_prob, policy_std
+from preforl.seeding import rng_state, seed_everything, set_rng_state
+
+Evaluate = Callable[[MLPPolicy], dict[str, float]]
+# Fields a resumed run may change: they say how long and how often, not what is learned.
+SCHEDULE_FIELDS = ("steps", "eval_every", "eval_episodes", "log_every", "checkpoint_every")
+
+
+def resolve_device(device: str | torch.device = "auto") -> torch.device:
+    if str(device) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+class Trainer:
+    def __init__(
+        self,
+        config: TrainConfig,
+        dataset: TrajectoryDataset,
+        *,
+        logger: Logger | None = None,
+        device: str | torch.device = "auto",
+    ) -> None:
+        self.config = config
+        self.dataset = dataset
+        self.logger = logger or NullLogger()
+        self.device = resolve_device(device)
+        seed_everything(config.seed)
+        self.policy = MLPPolicy(
+            dataset.obs_dim, dataset.act_dim, config.hidden, kind=config.policy,
+            action_low=dataset.action_low, action_high=dataset.action_high,
+        ).to(self.device)
+        # fused: one kernel for the whole update (on CPU too), instead of ~10 passes per tensor
+        self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=config.lr, fused=True)
+        self.sampler = PairSampler(dataset, config, device=self.device,
+                                   setup_seed=config.seed + 1_000_003)
+        self.generator = torch.Generator().manual_seed(config.seed)
+        self.noise = torch.Generator(device=self.device).manual_seed(config.seed + 1)
+        self.step = 0
+
+    # -- one gradient step ------------------------------------------------------------------
+    def train_step(self) -> dict[str, torch.Tensor]:
+        """Samples a batch, takes one optimizer step, returns detached train metrics."""
+        batch = self.sampler.sample(self.generator, self.noise)
+        loss, metrics = self.loss(batch)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.step += 1
+        return metrics
+
+    def loss(self, batch: PairBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        cfg = self.config
+        states = batch.states
+        if batch.neg_states is not None:
+            states = torch.cat([states, batch.neg_states])  # one pass for both sides (CPL)
+        with self._autocast():
+            mean, log_std = self.policy(states)
+        batch_size = batch.actions.shape[0]
+        pos_mean = mean[:batch_size]
+        pos_log_std = None if log_std is None else log_std[:batch_size]
+        logp_pos = log_prob(pos_mean, pos_log_std, batch.actions)
+        if batch.neg_states is None:
+            # Degraded copies share the positive's states: broadcast its (μ, σ) over M copies.
+            logp_neg = log_prob(pos_mean.unsqueeze(1),
+                                None if pos_log_std is None else pos_log_std.unsqueeze(1),
+                                batch.neg_actions)
+        else:
+            logp_neg = log_prob(mean[batch_size:], None if log_std is None else
+                                log_std[batch_size:], batch.neg_actions[:, 0]).unsqueeze(1)
+        s_pos, s_neg, logits = pair_logits(logp_pos, logp_neg, alpha=cfg.alpha, gamma=cfg.gamma,
+                                           lam=cfg.lam, mask=batch.mask, neg_mask=batch.neg_mask)
+        mask = batch.mask.float()
+        steps = mask.sum()
+        bc_loss = -(logp_pos * mask).sum() / steps
+        pair_loss = F.softplus(-logits).mean()
+        if cfg.algo == "bc":
+            loss = bc_loss
+        else:
+            loss = pair_loss + cfg.bc_coeff * bc_loss if cfg.bc_coeff else pair_loss
+        with torch.no_grad():
+            squared_error = ((pos_mean - batch.actions) ** 2).mean(-1)
+            std = policy_std(pos_log_std).to(mask.device)
+            if std.dim():
+                std = (std.mean(-1) * mask).sum() / steps
+            metrics = {
+                "train/loss": loss.detach(),
+                "train/pair_loss": pair_loss.detach(),
+                "train/bc_loss": bc_loss.detach(),
+                "train/accuracy": (logits > 0).float().mean(),
+                "train/s_pos": s_pos.mean(),
+                "train/s_neg": s_neg.mean(),
+                "train/pair_weight": torch.sigmoid(-logits).mean(),
+                "train/action_mse": (squared_error * mask).sum() / steps,
+                "train/policy_std": std,
+            }
+        return loss, metrics
+
+    def _autocast(self) -> Any:
+        if self.config.precision == "bf16":
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return nullcontext()
+
+    # -- the loop ---------------------------------------------------------------------------
+    def fit(
+        self,
+        *,
+        evaluate: Evaluate | None = None,
+        checkpoint_path: str | Path | None = None,
+        progress: bool = False,
+    ) -> dict[str, float]:
+        """Trains from the current step to ``config.steps``; returns the last train and eval
+        metrics. Evaluates every ``eval_every`` steps and at the end; checkpoints every
+        ``checkpoint_every`` steps and at the end when ``checkpoint_path`` is given."""
+        cfg = self.config
+        summary: dict[str, float] = {}
+        totals: dict[str, torch.Tensor] = {}
+        count = 0
+        bar = tqdm(total=cfg.steps, initial=self.step, disable=not progress, desc="train",
+                   unit="step", dynamic_ncols=True)
+        evaluated_at = -1
+        while self.step < cfg.steps:
+            metrics = self.train_step()
+            for name, value in metrics.items():
+                totals[name] = totals.get(name, 0) + value
+            count += 1
+            bar.update(1)
+            if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+                logged = {name: float(total) / count for name, total in totals.items()}
+                self.logger.log_metrics(logged, self.step)
+                summary.update(logged)
+                bar.set_postfix(loss=f"{logged['train/loss']:.4f}",
+                                acc=f"{logged['train/accuracy']:.2f}")
+                totals, count = {}, 0
+            if evaluate and cfg.eval_every and self.step % cfg.eval_every == 0:
+                summary.update(self._evaluate(evaluate))
+                evaluated_at = self.step
+            if checkpoint_path and cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
+                self.save(checkpoint_path)
+        bar.close()
+        if evaluate and evaluated_at != self.step:
+            summary.update(self._evaluate(evaluate))
+        if checkpoint_path:
+            self.save(checkpoint_path)
+        return summary
+
+    def _evaluate(self, evaluate: Evaluate) -> dict[str, float]:
+        self.policy.eval()
+        with torch.no_grad():
+            results = {f"eval/{name}": float(value) for name, value in evaluate(self.policy).items()}
+        self.policy.train()
+        self.logger.log_metrics(results, self.step)
+        return results
+
+    # -- checkpoints ------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "step": self.step,
+            "config": self.config.to_params(),
+            "policy_init": self.policy.init_args,
+            "policy": self.policy.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+            "noise": self.noise.get_state(),
+            "rng": rng_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        current = self.config.to_params()
+        changed = sorted(name for name, value in state["config"].items()
+                         if name not in SCHEDULE_FIELDS and current.get(name) != value)
+        if changed:
+            raise ValueError(
+                f"the checkpoint was written with other hyperparameters ({', '.join(changed)})")
+        self.policy.load_state_dict(state["policy"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"])
+        self.noise.set_state(state["noise"])
+        set_rng_state(state["rng"])
+        self.step = int(state["step"])
+
+    def save(self, path: str | Path) -> None:
+        """Writes atomically: a crash mid-write leaves the previous checkpoint intact."""
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save(self.state_dict(), tmp)
+        os.replace(tmp, path)
+
+    def load(self, path: str | Path) -> None:
+        self.load_state_dict(torch.load(path, map_location="cpu", weights_only=False))

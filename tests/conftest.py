@@ -1,0 +1,35 @@
+"""Shared fixtures: a synthetic toy dataset whose expert action is a known function of state."""
+
+import numpy as np
+import pytest
+
+from preforl.data.trajectories import Episode, TrajectoryDataset
+
+TOY_OBS, TOY_ACT = 6, 3
+
+
+def toy_expert(obs: np.ndarray) -> np.ndarray:
+    weights = np.linspace(-1, 1, TOY_OBS * TOY_ACT).reshape(TOY_OBS, TOY_ACT)
+    return np.tanh(obs @ weights)
+
+
+def make_toy_dataset(n_success=16, n_failure=8, length=60, seed=0, short_every=0):
+    """Expert episodes (success) follow ``toy_expert``; failures act at random. Rewards are the
+    negative distance of the action to the expert's, so failures score lower (state degrader).
+    ``short_every`` makes every n-th success episode 10 steps long (masked segments)."""
+    rng = np.random.default_rng(seed)
+    episodes = []
+    for i in range(n_success + n_failure):
+        success = i < n_success
+        n = 10 if success and short_every and i % short_every == 0 else length
+        obs = np.cumsum(rng.normal(0, 0.3, (n, TOY_OBS)), axis=0)
+        expert = toy_expert(obs)
+        actions = expert if success else rng.uniform(-1, 1, (n, TOY_ACT))
+        rewards = -np.linalg.norm(actions - expert, axis=1)
+        episodes.append(Episode(obs, actions, rewards, success))
+    return TrajectoryDataset.from_episodes(episodes, -np.ones(TOY_ACT), np.ones(TOY_ACT), "toy")
+
+
+@pytest.fixture
+def toy_dataset():
+    return make_toy_dataset()

@@ -1,0 +1,93 @@
+"""Bad input: one clear line naming the problem and the fix, exit status 2, no traceback."""
+
+import dataclasses
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from preforl import suites
+from preforl.__main__ import main
+from preforl.data.trajectories import Episode, TrajectoryDataset
+
+TRAIN = ["train", "--suite", "metaworld", "--task", "door-open", "--profile", "quick"]
+
+
+def fails(argv, capsys, *fragments):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1, err
+    for fragment in fragments:
+        assert fragment in err, err
+    return err
+
+
+def test_unknown_suite_lists_valid_ones(capsys):
+    fails(["train", "--suite", "atari", "--task", "pong"], capsys, "unknown suite 'atari'",
+          "metaworld")
+
+
+def test_unknown_task_lists_valid_ones(capsys):
+    fails(["train", "--suite", "metaworld", "--task", "dance"], capsys, "unknown task 'dance'",
+          "door-open", "hammer")
+
+
+@pytest.mark.parametrize("assignment, fragment", [
+    ("sigma=0", "sigma must be > 0"), ("sigma=-0.1", "sigma must be > 0"),
+    ("lam=0", "lam must be in (0, 1]"), ("lam=1.5", "lam must be in (0, 1]"),
+    ("k=0", "k must be >= 1"), ("window=50", "window must be >= k"),
+    ("batch_size=0", "batch_size must be >= 1"), ("ratio=2.5", "ratio must be"),
+    ("policy=laplace", "policy must be one of"), ("k=abc", "not a valid int"),
+])
+def test_bad_hyperparameters(capsys, assignment, fragment):
+    fails([*TRAIN, "--set", assignment], capsys, fragment)
+
+
+def test_unknown_set_name_lists_valid_names(capsys):
+    fails([*TRAIN, "--set", "sigmaa=0.1"], capsys, "unknown hyperparameter sigmaa", "sigma",
+          "lam", "ratio")
+
+
+def test_unwritable_output_directory(capsys, tmp_path):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    if os.access(locked, os.W_OK):  # root ignores permissions: use a path under a file
+        blocker = tmp_path / "file"
+        blocker.write_text("")
+        out = blocker / "run"
+    else:
+        out = locked / "run"
+    fails([*TRAIN, "--out", str(out)], capsys, "cannot write to output directory", "--out")
+
+
+def _suite_with_data(monkeypatch, episodes):
+    dataset = lambda task: TrajectoryDataset.from_episodes(  # noqa: E731
+        episodes, -np.ones(2), np.ones(2), "test/bad-v0")
+    patched = dataclasses.replace(suites.SUITES["metaworld"], load_dataset=dataset, collect=None)
+    monkeypatch.setitem(suites.SUITES, "metaworld", patched)
+
+
+def test_dataset_without_successful_trajectory(capsys, monkeypatch, tmp_path):
+    episode = Episode(np.zeros((5, 3)), np.zeros((5, 2)), np.zeros(5), success=False)
+    _suite_with_data(monkeypatch, [episode, episode])
+    fails([*TRAIN, "--out", str(tmp_path / "run")], capsys, "no successful trajectory", "D+")
+
+
+@pytest.mark.parametrize("field", ["observations", "actions"])
+def test_nan_or_inf_in_data(capsys, monkeypatch, tmp_path, field):
+    values = {"observations": np.zeros((5, 3)), "actions": np.zeros((5, 2))}
+    values[field][2, 1] = np.nan if field == "observations" else np.inf
+    _suite_with_data(monkeypatch, [Episode(values["observations"], values["actions"],
+                                           np.zeros(5), success=True)])
+    fails([*TRAIN, "--out", str(tmp_path / "run")], capsys, f"NaN/inf values in {field}",
+          "step 2")
+
+
+def test_command_line_exit_has_no_traceback():
+    proc = subprocess.run([sys.executable, "-m", "preforl", *TRAIN, "--set", "lam=2"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr and "lam must be in (0, 1]" in proc.stderr
