@@ -53,6 +53,7 @@ class EvalJob:
     seeds: tuple[int, ...]
     num_envs: int = 10  # environments stepped in lockstep
     stop_on_success: bool = False  # end an episode at its first success (score is unchanged)
+    policy_threads: int = 1  # torch intra-op threads while the job runs (see run_episodes)
 
 
 class Executor(Protocol):
@@ -90,8 +91,22 @@ def evaluate_policy(
 
 def run_episodes(job: EvalJob) -> list[EpisodeRecord]:
     """Plays ``job.seeds`` on up to ``job.num_envs`` envs at once; a finished env is reset
-    with the next seed, so the policy always sees a full batch while seeds remain."""
-    policy = job.policy.build()
+    with the next seed, so the policy always sees a full batch while seeds remain.
+
+    The policy runs with ``job.policy_threads`` torch threads (restored afterwards): batches of
+    a few observations gain little from more, and on a shared machine idle intra-op threads
+    wait for busy cores (a 1024x3 MLP call went from ~1 ms to ~30 ms with 2 threads on 2 busy
+    cores). Parallelism across episodes comes from jobs (one per Ray task)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(job.policy_threads)
+    try:
+        return _run_episodes(job)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run_episodes(job: EvalJob) -> list[EpisodeRecord]:
+    policy = _inference_layout(job.policy.build())
     pending = list(job.seeds)
     envs = [job.make_env() for _ in range(min(job.num_envs, len(pending)))]
     slots: list[dict[str, Any] | None] = [None] * len(envs)
@@ -124,6 +139,17 @@ def run_episodes(job: EvalJob) -> list[EpisodeRecord]:
         for env in envs:
             env.close()
     return sorted(records.values(), key=lambda record: order[record.seed])
+
+
+def _inference_layout(policy: MLPPolicy) -> MLPPolicy:
+    """Stores each Linear weight (out, in) as the transposed view of a row-major (in, out)
+    matrix: the same values, but ``x @ W.T`` then needs no transposed operand, which MKL's
+    small-batch GEMM runs faster (1024x1024 layers, 10 rows, one thread: 2.3 -> 1.4 ms)."""
+    for module in policy.modules():
+        if isinstance(module, torch.nn.Linear):
+            weight = module.weight.detach().t().contiguous().t()
+            module.weight = torch.nn.Parameter(weight, requires_grad=False)
+    return policy
 
 
 def _start(env: gym.Env, seed: int) -> tuple[dict[str, Any], np.ndarray]:

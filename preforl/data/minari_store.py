@@ -9,7 +9,8 @@ prepends the reset info; success rules here only use ``any``, so both layouts lo
 Writing is atomic: the dataset is built with ``minari.create_dataset_from_buffers`` under a hidden
 temporary datasets root (``<root>/.preforl-tmp-*``, ignored by Minari's listings) and renamed into
 ``<root>/<id>`` only when complete; on any failure the temporary folder is removed. An id that is
-already on disk is the cache and is never rewritten.
+already on disk is the cache and is never rewritten. ``combine_datasets`` (``minari.combine_datasets``
+of local datasets, e.g. MuJoCo medium + expert) writes the same way.
 
 Dict observations (goal environments) are flattened by ``flatten_observations``: the
 ``observation`` entry, then ``desired_goal`` if present (``achieved_goal`` is dropped, it repeats
@@ -177,19 +178,57 @@ def write_dataset(
                 requirements=requirements, data_format="hdf5",
             )
             dataset.storage.update_metadata(metadata)
-        namespace = minari.dataset.minari_dataset.parse_dataset_id(dataset_id)[0]
-        if namespace is not None and namespace not in list_local_namespaces():
-            with contextlib.suppress(ValueError):  # created meanwhile by another writer
-                create_namespace(namespace)
-        target = dataset_path(dataset_id)
-        target.parent.mkdir(parents=True, exist_ok=True)
+        return _publish(tmp_root, dataset_id)
+    finally:
+        shutil.rmtree(tmp_root, ignore_errors=True)
+
+
+def _publish(tmp_root: Path, dataset_id: str) -> bool:
+    """Renames the complete dataset built under ``tmp_root`` into the datasets root; False if
+    a concurrent writer published it first."""
+    namespace = minari.dataset.minari_dataset.parse_dataset_id(dataset_id)[0]
+    if namespace is not None and namespace not in list_local_namespaces():
+        with contextlib.suppress(ValueError):  # created meanwhile by another writer
+            create_namespace(namespace)
+    target = dataset_path(dataset_id)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.rename(tmp_root / dataset_id, target)
+    except OSError:
+        if not dataset_exists(dataset_id):  # not a concurrent writer winning the race
+            raise
+        return False
+    return True
+
+
+def combine_datasets(
+    dataset_id: str,
+    source_ids: Sequence[str],
+    *,
+    extra_metadata: Mapping[str, Any] | None = None,
+    missing_hint: str | None = None,
+) -> bool:
+    """Writes the local datasets ``source_ids`` as one dataset ``dataset_id`` with
+    ``minari.combine_datasets``, atomically like ``write_dataset``; False if it exists.
+    A missing source raises ``DatasetError`` naming it (and ``missing_hint`` or its download)."""
+    if dataset_exists(dataset_id):
+        return False
+    sources = []
+    for source in source_ids:
         try:
-            os.rename(tmp_root / dataset_id, target)
-        except OSError:
-            if not dataset_exists(dataset_id):  # not a concurrent writer winning the race
-                raise
-            return False
-        return True
+            sources.append(minari.load_dataset(source, download=False))
+        except FileNotFoundError:
+            raise _missing(source, missing_hint) from None
+    root = datasets_root()
+    _sweep_stale_temps(root)
+    tmp_root = root / f"{_TMP_PREFIX}{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp_root.mkdir()
+    try:
+        with _datasets_root_at(tmp_root):
+            (tmp_root / dataset_id).parent.mkdir(parents=True, exist_ok=True)
+            combined = minari.combine_datasets(sources, dataset_id)
+            combined.storage.update_metadata(dict(extra_metadata or {}))
+        return _publish(tmp_root, dataset_id)
     finally:
         shutil.rmtree(tmp_root, ignore_errors=True)
 

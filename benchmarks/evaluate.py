@@ -1,0 +1,171 @@
+"""Speed of rollout evaluation (preforl.evaluate): the lockstep vectorised evaluator against a
+one-env loop on the same policy, and the policy's share of evaluation time.
+
+For each environment, the same random-weight policy (the paper's MLP, 1024x1024x1024 by default)
+plays ``--episodes`` episodes twice: with ``evaluate_policy(num_envs=N)`` (one batched policy
+call per step for N envs), and with a plain one-env loop (reset, then ``policy.act`` on one
+observation and ``env.step`` until the episode ends). Episodes are full length (no early stop),
+so both modes step the same episodes; the benchmark checks they give the same returns.
+
+Reported per mode: episodes/s, env steps/s, and the share of wall time spent in the policy
+(``MLPPolicy.act``, including the observation -> tensor copy) and in the env (``step`` and
+``reset``) and in building envs (the evaluator builds its ``num_envs`` envs per call; the
+one-env loop reuses one, built outside the timing). The rest is the evaluator's own Python and
+time the process waits for a core on a shared machine. The speed-up is vectorised / one-env.
+
+    python benchmarks/evaluate.py [--envs metaworld:door-open,mujoco:HalfCheetah-v5]
+        [--episodes 20] [--num-envs 10] [--hidden 1024,1024,1024] [--threads 1] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from preforl.evaluate import evaluate_policy  # noqa: E402
+from preforl.policy import MLPPolicy  # noqa: E402
+
+TIMERS = {"policy": 0.0, "env": 0.0, "make": 0.0}
+
+
+class TimedEnv(gym.Wrapper):
+    """Adds the time spent in ``step`` and ``reset`` to ``TIMERS["env"]``."""
+
+    def step(self, action: Any) -> Any:
+        start = time.perf_counter()
+        try:
+            return self.env.step(action)
+        finally:
+            TIMERS["env"] += time.perf_counter() - start
+
+    def reset(self, **kwargs: Any) -> Any:
+        start = time.perf_counter()
+        try:
+            return self.env.reset(**kwargs)
+        finally:
+            TIMERS["env"] += time.perf_counter() - start
+
+
+def make_env(name: str) -> gym.Env:
+    start = time.perf_counter()
+    kind, _, env_id = name.partition(":")
+    if kind == "metaworld":
+        from preforl.data import metaworld
+
+        env = metaworld.make_env(env_id)
+    else:
+        env = gym.make(env_id)
+    TIMERS["make"] += time.perf_counter() - start
+    return TimedEnv(env)
+
+
+def timed_act(original):
+    @functools.wraps(original)
+    def act(self: MLPPolicy, obs: torch.Tensor) -> torch.Tensor:
+        start = time.perf_counter()
+        try:
+            return original(self, obs)
+        finally:
+            TIMERS["policy"] += time.perf_counter() - start
+    return act
+
+
+def one_env_loop(policy: MLPPolicy, env: gym.Env, seeds: list[int]) -> tuple[list[float], int]:
+    returns, steps = [], 0
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed)
+        total, done = 0.0, False
+        while not done:
+            start = time.perf_counter()
+            with torch.inference_mode():
+                action = policy.act(torch.as_tensor(obs[None], dtype=torch.float32))[0].numpy()
+            TIMERS["policy"] += time.perf_counter() - start
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += float(reward)
+            steps += 1
+            done = terminated or truncated
+        returns.append(total)
+    return returns, steps
+
+
+def bench(name: str, episodes: int, num_envs: int, hidden: tuple[int, ...]) -> dict:
+    probe = make_env(name)
+    obs_dim, act_dim = probe.observation_space.shape[0], probe.action_space.shape[0]
+    torch.manual_seed(0)
+    policy = MLPPolicy(obs_dim, act_dim, hidden, kind="fixed_var",
+                       action_low=torch.as_tensor(probe.action_space.low),
+                       action_high=torch.as_tensor(probe.action_space.high)).eval()
+    seeds = list(range(1_000_000, 1_000_000 + episodes))
+    result: dict[str, Any] = {"env": name, "episodes": episodes, "num_envs": num_envs,
+                              "hidden": list(hidden), "threads": torch.get_num_threads()}
+    modes = {}
+    for mode in ("one_env", "vectorised"):
+        TIMERS.update(policy=0.0, env=0.0, make=0.0)
+        start = time.perf_counter()
+        if mode == "one_env":
+            returns, steps = one_env_loop(policy, probe, seeds)
+        else:
+            original = MLPPolicy.act
+            MLPPolicy.act = timed_act(original)
+            try:
+                records = evaluate_policy(policy, functools.partial(make_env, name), seeds,
+                                          num_envs=num_envs)
+            finally:
+                MLPPolicy.act = original
+            returns, steps = [r.episode_return for r in records], sum(r.length for r in records)
+        wall = time.perf_counter() - start
+        modes[mode] = {"episodes_per_s": episodes / wall, "steps_per_s": steps / wall,
+                       "seconds": wall, "policy_share": TIMERS["policy"] / wall,
+                       "env_share": TIMERS["env"] / wall, "make_share": TIMERS["make"] / wall,
+                       "returns": returns}
+    probe.close()
+    np.testing.assert_allclose(modes["vectorised"]["returns"], modes["one_env"]["returns"],
+                               rtol=1e-3, atol=1e-3)  # same episodes (batched matmuls round)
+    for mode in modes.values():
+        del mode["returns"]
+    result.update(modes)
+    result["speedup"] = modes["vectorised"]["episodes_per_s"] / modes["one_env"]["episodes_per_s"]
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--envs", default="metaworld:door-open,mujoco:HalfCheetah-v5",
+                        help="comma-separated metaworld:TASK or mujoco:ENV_ID")
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--num-envs", type=int, default=10)
+    parser.add_argument("--hidden", type=lambda s: tuple(int(h) for h in s.split(",")),
+                        default=(1024, 1024, 1024))
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads of the one-env loop (the evaluator's default is 1)")
+    parser.add_argument("--json", action="store_true", help="one JSON object on the last line")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    results = []
+    for name in args.envs.split(","):
+        result = bench(name, args.episodes, args.num_envs, args.hidden)
+        results.append(result)
+        one, vec = result["one_env"], result["vectorised"]
+        print(f"{name}: one-env {one['episodes_per_s']:.2f} ep/s (policy "
+              f"{100 * one['policy_share']:.0f}%, env {100 * one['env_share']:.0f}%) | "
+              f"vectorised x{args.num_envs} {vec['episodes_per_s']:.2f} ep/s (policy "
+              f"{100 * vec['policy_share']:.0f}%, env {100 * vec['env_share']:.0f}%, env build "
+              f"{100 * vec['make_share']:.0f}%) | "
+              f"speed-up {result['speedup']:.2f}x")
+    if args.json:
+        print(json.dumps(results))
+
+
+if __name__ == "__main__":
+    main()
