@@ -48,7 +48,8 @@ def _collect(args: argparse.Namespace) -> int:
     suite.check_task(args.task)
     if suite.collect is None:
         raise PreforlError(f"suite {suite.name} uses published datasets; nothing to collect")
-    dataset_id = suite.collect(args.task, episodes=args.episodes, seed=args.seed)
+    sizes = {} if args.episodes is None else {"episodes": args.episodes}
+    dataset_id = suite.collect(args.task, seed=args.seed, **sizes)
     print(dataset_id)
     return 0
 
@@ -91,7 +92,8 @@ def _parser() -> argparse.ArgumentParser:
     collect = commands.add_parser("collect", help="generate and cache a suite's dataset")
     collect.add_argument("--suite", required=True)
     collect.add_argument("--task", required=True)
-    collect.add_argument("--episodes", type=int, default=50)
+    collect.add_argument("--episodes", type=int,
+                         help="episodes (metaworld, default 50) or goals (maze2d, default 1000)")
     collect.add_argument("--seed", type=int, default=0, help="first demonstration seed")
     collect.set_defaults(command=_collect)
 

@@ -44,10 +44,14 @@ def prepare_output_dir(out: str | Path) -> Path:
     return path
 
 
-def load_dataset(suite: Suite, task: str, *, collect_missing: bool = True) -> TrajectoryDataset:
-    """The task's dataset; a generated suite's dataset is generated (and cached) if missing."""
+def load_dataset(suite: Suite, task: str, *, collect_missing: bool = True,
+                 algo: str | None = None) -> TrajectoryDataset:
+    """The task's dataset; a generated suite's dataset is generated (and cached) if missing.
+    ``algo="cpl"`` gets the suite's ``cpl_dataset`` where it has one (e.g. relabelled failures)."""
     if suite.collect is not None and collect_missing:
         suite.collect(task)  # returns at once when the dataset is cached
+    if algo == "cpl" and suite.cpl_dataset is not None:
+        return suite.cpl_dataset(task)
     return suite.load_dataset(task)
 
 
@@ -60,7 +64,7 @@ def evaluator(suite: Suite, task: str, config: TrainConfig, executor: Executor |
     def evaluate(policy: MLPPolicy) -> dict[str, float]:
         records = evaluate_policy(policy, make_env, seeds, executor=executor, jobs=jobs,
                                   stop_on_success=suite.stop_on_success)
-        return suite.score(records)
+        return suite.score(task, records)
 
     return evaluate
 
@@ -90,7 +94,7 @@ def train_run(
     checkpoint = out / CHECKPOINT
     resume_step: int | None = None
     started = time.perf_counter()
-    dataset = dataset or load_dataset(suite, task)
+    dataset = dataset or load_dataset(suite, task, algo=config.algo)
     trainer = Trainer(config, dataset, device=device)
     if checkpoint.exists():
         try:

@@ -17,7 +17,7 @@ import gymnasium as gym
 import numpy as np
 
 from preforl.config import TrainConfig
-from preforl.data import metaworld
+from preforl.data import adroit, antmaze, d4rl, maze2d, metaworld, mujoco
 from preforl.data.trajectories import TrajectoryDataset
 from preforl.errors import SuiteError
 from preforl.evaluate import EpisodeRecord
@@ -34,9 +34,11 @@ class Suite:
     load_dataset: Callable[[str], TrajectoryDataset]
     env_factory: Callable[[str], Callable[[], gym.Env]]  # task -> picklable env constructor
     eval_seeds: Callable[[str, int, int], list[int]]  # (task, run seed, n) -> episode seeds
-    score: Callable[[Sequence[EpisodeRecord]], dict[str, float]]
+    score: Callable[[str, Sequence[EpisodeRecord]], dict[str, float]]  # (task, episodes)
     stop_on_success: bool = False  # episodes may end at first success without changing score
     collect: Callable[..., str] | None = None  # generates the dataset (generated suites only)
+    # algo=cpl's dataset where it differs from load_dataset's (maze2d: relabelled failures, D-)
+    cpl_dataset: Callable[[str], TrajectoryDataset] | None = None
 
     def check_task(self, task: str) -> None:
         if task not in self.tasks:
@@ -59,6 +61,18 @@ def success_score(records: Sequence[EpisodeRecord]) -> dict[str, float]:
             "return_mean": float(returns), "episodes": float(len(records))}
 
 
+def goals_score(records: Sequence[EpisodeRecord]) -> dict[str, float]:
+    """Headline = mean goals reached per episode: the return under ``maze2d.GoalCounting``,
+    which pays 1 per goal contact (continuing task, goal resampled on contact)."""
+    goals = np.array([r.episode_return for r in records], dtype=np.float64)
+    mean = float(goals.mean()) if records else float("nan")
+    return {"score": mean, "goals_mean": mean,
+            "goals_std": float(goals.std()) if records else float("nan"),
+            "success_rate": float(np.mean([r.success for r in records])) if records
+            else float("nan"),
+            "return_mean": mean, "episodes": float(len(records))}
+
+
 _METAWORLD_PAPER = {  # Table 11 (state observations instead of images)
     "gamma": 1.0, "alpha": 0.1, "lam": 0.5, "k": 100, "window": 200, "batch_size": 64,
     "steps": 15000, "lr": 3e-4, "operators": "action", "sigma": 0.01,
@@ -69,6 +83,45 @@ _METAWORLD_QUICK = {  # CPU-sized: the paper's loss settings on a smaller net an
     "hidden": (256, 256, 256), "steps": 3000, "eval_episodes": 20, "eval_every": 1000,
     "precision": "bf16",
 }
+_MAZE2D_PAPER = {  # Table 12
+    "gamma": 1.0, "alpha": 0.1, "lam": 0.5, "k": 100, "window": 200, "batch_size": 64,
+    "steps": 500, "lr": 3e-4, "operators": "action", "sigma": 0.01,
+    "hidden": (1024, 1024, 1024), "eval_episodes": 50, "eval_every": 0,
+}
+_MAZE2D_QUICK = {  # CPU-sized: Table 12's loss settings and budget on a smaller net
+    **_MAZE2D_PAPER,
+    "hidden": (256, 256, 256), "eval_episodes": 20,
+}
+
+# eval_every (not in the tables): 5000, as for MetaWorld, i.e. 3 points per 15000-step run.
+_ADROIT_PAPER = {  # Table 10 (eval: 20 episodes per point, Table 1)
+    "gamma": 1.0, "alpha": 0.1, "lam": 0.5, "k": 64, "window": 200, "batch_size": 20,
+    "steps": 15000, "lr": 3e-4, "operators": "action+state", "sigma": 0.01, "nprobe": 10,
+    "n_neighbors": 10, "margin": 0.1, "hidden": (1024, 1024, 1024), "eval_episodes": 20,
+    "eval_every": 5000,
+}
+_ADROIT_QUICK = {  # CPU-sized: Table 10's loss settings on a smaller net and budget
+    **_ADROIT_PAPER,
+    "hidden": (256, 256, 256), "steps": 3000, "eval_every": 1000, "precision": "bf16",
+}
+_SPARSE_MUJOCO_PAPER = {  # Table 14 (eval: 50 episodes per point, Table 2)
+    "gamma": 1.0, "alpha": 0.1, "lam": 0.5, "k": 100, "window": 200, "batch_size": 64,
+    "steps": 15000, "lr": 3e-4, "operators": "action", "sigma": 0.01,
+    "hidden": (1024, 1024, 1024), "eval_episodes": 50, "eval_every": 5000,
+}
+_SPARSE_MUJOCO_QUICK = {  # CPU-sized: Table 14's loss settings on a smaller net and budget
+    **_SPARSE_MUJOCO_PAPER,
+    "hidden": (256, 256, 256), "steps": 3000, "eval_episodes": 20, "eval_every": 1000,
+    "precision": "bf16",
+}
+# AntMaze: the paper gives no table. Our choice: the settings Tables 11 and 14 share (k 100,
+# batch 64, 15000 steps; Maze2D's 500 steps, Table 12, look too few for an 8-joint ant); the
+# action operator only, as for the other diverse, multi-start navigation data (Maze2D; the
+# paper keeps the state operator for Adroit's narrow data, appendix H.1); 100 evaluation
+# episodes, common for AntMaze in offline RL (a success %'s std error is then <= 5 points).
+_ANTMAZE_PAPER = {**_SPARSE_MUJOCO_PAPER, "eval_episodes": 100}
+_ANTMAZE_QUICK = {**_SPARSE_MUJOCO_QUICK}
+
 
 SUITES: dict[str, Suite] = {
     "metaworld": Suite(
@@ -79,9 +132,53 @@ SUITES: dict[str, Suite] = {
         load_dataset=lambda task: metaworld.load(task),
         env_factory=lambda task: functools.partial(metaworld.make_env, task),
         eval_seeds=lambda task, seed, n: metaworld.eval_seeds(n, seed),
-        score=success_score,
+        score=lambda task, records: success_score(records),
         stop_on_success=True,
         collect=metaworld.collect,
+    ),
+    "maze2d": Suite(
+        name="maze2d",
+        tasks=maze2d.TASKS,
+        headline="mean goals reached per episode (continuing, goal resampled on contact, "
+                 "fixed start)",
+        profiles={"paper": _MAZE2D_PAPER, "quick": _MAZE2D_QUICK},
+        load_dataset=lambda task: maze2d.load(task),
+        env_factory=lambda task: functools.partial(maze2d.make_eval_env, task),
+        eval_seeds=lambda task, seed, n: maze2d.eval_seeds(n, seed),
+        score=lambda task, records: goals_score(records),
+        collect=maze2d.collect,
+        cpl_dataset=lambda task: maze2d.load_relabelled(task),
+    ),
+    "adroit": Suite(
+        name="adroit",
+        tasks=adroit.TASKS,
+        headline="D4RL normalized score, 100*(mean return - ref_min)/(ref_max - ref_min)",
+        profiles={"paper": _ADROIT_PAPER, "quick": _ADROIT_QUICK},
+        load_dataset=lambda task: adroit.load(task),
+        env_factory=lambda task: adroit.env_factory(task),
+        eval_seeds=lambda task, seed, n: d4rl.eval_seeds(n, seed),
+        score=adroit.score,
+    ),
+    "sparse-mujoco": Suite(
+        name="sparse-mujoco",
+        tasks=mujoco.TASKS,
+        headline="success % (episode return above the dataset's 75th-percentile return)",
+        profiles={"paper": _SPARSE_MUJOCO_PAPER, "quick": _SPARSE_MUJOCO_QUICK},
+        load_dataset=lambda task: mujoco.load(task),
+        env_factory=lambda task: mujoco.env_factory(task),
+        eval_seeds=lambda task, seed, n: d4rl.eval_seeds(n, seed),
+        score=mujoco.score,
+    ),
+    "antmaze": Suite(
+        name="antmaze",
+        tasks=antmaze.TASKS,
+        headline="success % (goal reached at any step)",
+        profiles={"paper": _ANTMAZE_PAPER, "quick": _ANTMAZE_QUICK},
+        load_dataset=lambda task: antmaze.load(task),
+        env_factory=lambda task: antmaze.env_factory(task),
+        eval_seeds=lambda task, seed, n: d4rl.eval_seeds(n, seed),
+        score=lambda task, records: success_score(records),
+        stop_on_success=True,
     ),
 }
 

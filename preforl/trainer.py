@@ -135,24 +135,27 @@ class Trainer:
         evaluate: Evaluate | None = None,
         checkpoint_path: str | Path | None = None,
         progress: bool = False,
+        until: int | None = None,
     ) -> dict[str, float]:
-        """Trains from the current step to ``config.steps``; returns the last train and eval
-        metrics. Evaluates every ``eval_every`` steps and at the end; checkpoints every
-        ``checkpoint_every`` steps and at the end when ``checkpoint_path`` is given."""
+        """Trains from the current step to ``until`` (default ``config.steps``); returns the
+        last train and eval metrics. Evaluates every ``eval_every`` steps and at the end;
+        checkpoints every ``checkpoint_every`` steps and at the end when ``checkpoint_path``
+        is given."""
         cfg = self.config
+        until = cfg.steps if until is None else min(until, cfg.steps)
         summary: dict[str, float] = {}
         totals: dict[str, torch.Tensor] = {}
         count = 0
-        bar = tqdm(total=cfg.steps, initial=self.step, disable=not progress, desc="train",
+        bar = tqdm(total=until, initial=self.step, disable=not progress, desc="train",
                    unit="step", dynamic_ncols=True)
         evaluated_at = -1
-        while self.step < cfg.steps:
+        while self.step < until:
             metrics = self.train_step()
             for name, value in metrics.items():
                 totals[name] = totals.get(name, 0) + value
             count += 1
             bar.update(1)
-            if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+            if self.step % cfg.log_every == 0 or self.step == until:
                 logged = {name: float(total) / count for name, total in totals.items()}
                 self.logger.log_metrics(logged, self.step)
                 summary.update(logged)
@@ -160,18 +163,19 @@ class Trainer:
                                 acc=f"{logged['train/accuracy']:.2f}")
                 totals, count = {}, 0
             if evaluate and cfg.eval_every and self.step % cfg.eval_every == 0:
-                summary.update(self._evaluate(evaluate))
+                summary.update(self.run_evaluation(evaluate))
                 evaluated_at = self.step
             if checkpoint_path and cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
                 self.save(checkpoint_path)
         bar.close()
         if evaluate and evaluated_at != self.step:
-            summary.update(self._evaluate(evaluate))
+            summary.update(self.run_evaluation(evaluate))
         if checkpoint_path:
             self.save(checkpoint_path)
         return summary
 
-    def _evaluate(self, evaluate: Evaluate) -> dict[str, float]:
+    def run_evaluation(self, evaluate: Evaluate) -> dict[str, float]:
+        """Evaluates the current policy and logs ``eval/*`` at the current step."""
         self.policy.eval()
         with torch.no_grad():
             results = {f"eval/{name}": float(value) for name, value in evaluate(self.policy).items()}
