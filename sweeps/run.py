@@ -1,0 +1,214 @@
+"""The sweep service: ``python sweeps/run.py --suite SUITE [--ablation ...] [--resume]``.
+
+Expands the paper's grids over tasks, algorithms and seeds, runs every trial on Ray Tune (a
+local 2-core Ray or an existing cluster via ``--address``), logs to MLflow from the driver,
+and prints the sweep's table (mean ± std over seeds). Everything the user can get wrong is
+checked before Ray starts a trial.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import socket
+import sys
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+from preforl.config import ALGOS, parse_assignments  # noqa: E402
+from preforl.errors import ConfigError, PreforlError  # noqa: E402
+from preforl.suites import PROFILES, SUITES, get_suite  # noqa: E402
+from sweeps.space import (  # noqa: E402
+    ABLATIONS,
+    DEFAULT_SEEDS,
+    QUICK_TASKS,
+    TrialSpec,
+    expand_trials,
+    parse_grids,
+)
+from tracking.mlflow_logger import DEFAULT_TRACKING_URI, make_client  # noqa: E402
+
+
+def main(argv: list[str] | None = None, trainable: Any = None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        return run_sweep(args, trainable)
+    except PreforlError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+
+
+def run_sweep(args: argparse.Namespace, trainable: Any = None) -> int:
+    suite = get_suite(args.suite)
+    tasks = (args.tasks.split(",") if args.tasks else
+             list(QUICK_TASKS.get(suite.name, suite.tasks[:2])) if args.profile == "quick"
+             else list(suite.tasks))
+    algos = (args.algos or ("preforl,bc" if args.ablation == "none" else "preforl")).split(",")
+    unknown = [a for a in algos if a not in ALGOS]
+    if unknown:
+        raise ConfigError(f"unknown algo {', '.join(unknown)}; valid: {', '.join(ALGOS)}")
+    trials = expand_trials(
+        suite, tasks=tasks, algos=algos, seeds=DEFAULT_SEEDS[args.profile] if args.seeds is None
+        else args.seeds, profile=args.profile, ablation=args.ablation,
+        overrides=parse_assignments(args.set), grids=parse_grids(args.grid),
+        eval_episodes=args.eval_episodes)
+    experiment = args.experiment or f"{suite.name}-{args.ablation}-{args.profile}"
+    storage = _storage(args.storage)
+    state = storage / experiment
+    if args.resume and not state.exists():
+        raise PreforlError(f"nothing to resume: no sweep {experiment!r} in {storage}; drop "
+                           f"--resume to start it")
+    if not args.resume and state.exists():
+        raise PreforlError(f"sweep {experiment!r} already exists in {storage}; pass --resume to "
+                           f"continue it, or --experiment NEW to start another")
+    tracking_uri = args.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI",
+                                                         DEFAULT_TRACKING_URI)
+    make_client(tracking_uri).search_experiments(max_results=1)  # fails fast when unusable
+    _start_ray(args.address or os.environ.get("RAY_ADDRESS"), args.num_cpus)
+    return _tune(args, suite.name, trials, experiment, storage, tracking_uri, trainable)
+
+
+def _tune(args: argparse.Namespace, suite: str, trials: list[TrialSpec], experiment: str,
+          storage: Path, tracking_uri: str, trainable: Any) -> int:
+    import ray
+    from ray import tune
+
+    from sweeps.executor import trial_resources
+    from sweeps.mlflow_callback import MlflowSweepCallback
+    from sweeps.trainable import train_trial
+
+    resources = trial_resources(args.cpus_per_trial, args.gpus_per_trial, args.eval_workers)
+    needed = resources.required_resources
+    available = ray.cluster_resources()
+    short = {k: v for k, v in needed.items() if available.get(k, 0) < v}
+    if short:
+        raise PreforlError(
+            f"one trial needs {needed} but the cluster has {available}; lower "
+            f"--cpus-per-trial/--eval-workers/--gpus-per-trial or add nodes")
+    callback = MlflowSweepCallback(tracking_uri, experiment, experiment, {
+        "suite": suite, "ablation": args.ablation, "profile": args.profile,
+        "trials": len(trials), "algos": ",".join(sorted({t.algo for t in trials})),
+        "tasks": ",".join(sorted({t.task for t in trials})), "storage": str(storage)})
+    runnable = tune.with_resources(trainable or train_trial, resources)
+    if args.resume:
+        tuner = tune.Tuner.restore(str(storage / experiment), runnable, resume_unfinished=True,
+                                   resume_errored=True)
+    else:
+        space = {"spec": tune.grid_search([t.as_dict() for t in trials]),
+                 "cpus": args.cpus_per_trial, "eval_workers": args.eval_workers}
+        tuner = tune.Tuner(
+            runnable, param_space=space,
+            tune_config=tune.TuneConfig(
+                trial_name_creator=lambda trial: trial.config["spec"]["key"],
+                trial_dirname_creator=lambda trial: trial.config["spec"]["key"]),
+            run_config=tune.RunConfig(
+                name=experiment, storage_path=str(storage), callbacks=[callback],
+                failure_config=tune.FailureConfig(max_failures=args.max_failures),
+                checkpoint_config=tune.CheckpointConfig(num_to_keep=2)))
+    results = tuner.fit()
+    by_key = {t.key: t for t in trials}
+    rows = [(by_key.get(r.path.rstrip("/").rsplit("/", 1)[-1]) if r.config is None else
+             TrialSpec(**r.config["spec"]), r.metrics or {}, r.error) for r in results]
+    rows = [row for row in rows if row[0] is not None]
+    print(format_table(rows))
+    failed = [(spec, error) for spec, _, error in rows if error is not None]
+    for spec, error in failed:
+        print(f"FAILED {spec.key}: {str(error).strip().splitlines()[-1]}", file=sys.stderr)
+    print(f"\nMLflow: experiment {experiment!r} at {tracking_uri}\n  mlflow ui "
+          f"--backend-store-uri {tracking_uri}\nRay results: {storage / experiment}")
+    return 1 if failed else 0
+
+
+def format_table(rows: list[tuple[TrialSpec, dict[str, Any], Any]]) -> str:
+    """Markdown table: eval/score mean ± std over seeds per task, algo and swept values."""
+    groups: dict[tuple, list[float]] = defaultdict(list)
+    for spec, metrics, error in rows:
+        setting = ", ".join(f"{k}={v}" for k, v in spec.swept.items())
+        score = metrics.get("eval/score")
+        groups[(spec.task, spec.algo, setting)].append(
+            math.nan if error is not None or score is None else float(score))
+    lines = ["| task | algo | setting | eval/score (mean ± std) | seeds |", "|---|---|---|---|---|"]
+    for (task, algo, setting), scores in sorted(groups.items()):
+        done = [s for s in scores if not math.isnan(s)]
+        cell = f"{np.mean(done):.1f} ± {np.std(done):.1f}" if done else "—"
+        lines.append(f"| {task} | {algo} | {setting or '-'} | {cell} | {len(done)}/{len(scores)} |")
+    return "\n".join(lines)
+
+
+def _storage(path: str | None) -> Path:
+    storage = Path(path or "runs/ray").expanduser().resolve()
+    try:
+        storage.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise PreforlError(f"cannot create --storage {storage} ({error.strerror}); pass a "
+                           f"writable folder") from None
+    return storage
+
+
+def _start_ray(address: str | None, num_cpus: int | None) -> None:
+    import ray
+
+    if ray.is_initialized():
+        return
+    try:
+        if address:
+            _check_reachable(address)
+            ray.init(address=address, log_to_driver=True)
+        else:
+            ray.init(num_cpus=num_cpus, include_dashboard=False)
+    except (ConnectionError, RuntimeError, ValueError) as error:
+        raise PreforlError(f"cannot connect to the Ray cluster at {address!r} ({error}); check "
+                           f"--address/RAY_ADDRESS (ray status shows a running cluster's "
+                           f"address) or omit it to start a local Ray") from None
+
+
+def _check_reachable(address: str) -> None:
+    """Fails in seconds on a HOST:PORT nobody listens on (ray.init would wait for minutes)."""
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if address == "auto" or not sep or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host, int(port)), timeout=5).close()
+    except OSError as error:
+        raise ConnectionError(f"nothing listens at {host}:{port}: {error.strerror or error}") from None
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python sweeps/run.py", description=__doc__.splitlines()[0])
+    p.add_argument("--suite", required=True, choices=list(SUITES))
+    p.add_argument("--tasks", help="comma-separated tasks (default: all; quick: a few)")
+    p.add_argument("--algos", help="comma-separated of preforl,bc,cpl (default: preforl,bc; "
+                                   "preforl for ablations)")
+    p.add_argument("--ablation", default="none", choices=ABLATIONS,
+                   help="the paper's grid to sweep (none = the suite's main table)")
+    p.add_argument("--seeds", type=int, help="seeds per setting (default: paper 5, quick 2)")
+    p.add_argument("--profile", default="paper", choices=PROFILES)
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="fix a hyperparameter for every trial (repeatable)")
+    p.add_argument("--grid", action="append", default=[], metavar="NAME=V1,V2",
+                   help="sweep any hyperparameter (repeatable), crossed with the rest")
+    p.add_argument("--eval-episodes", type=int, help="evaluation episodes per evaluation")
+    p.add_argument("--num-cpus", type=int, help="CPUs of the local Ray (default: all)")
+    p.add_argument("--cpus-per-trial", type=int, default=1, help="CPUs of a trial's training")
+    p.add_argument("--eval-workers", type=int, default=1,
+                   help="Ray tasks (1 CPU each) per evaluation; 0 = evaluate in the trial")
+    p.add_argument("--gpus-per-trial", type=float, default=0.0, help="GPUs per trial (0.5 ok)")
+    p.add_argument("--max-failures", type=int, default=2, help="retries of a failing trial")
+    p.add_argument("--address", help="Ray cluster: auto or HOST:PORT (default: RAY_ADDRESS, "
+                                     "else a local Ray)")
+    p.add_argument("--tracking-uri", help=f"MLflow URI (default: {DEFAULT_TRACKING_URI})")
+    p.add_argument("--experiment", help="sweep and MLflow experiment name "
+                                        "(default: SUITE-ABLATION-PROFILE)")
+    p.add_argument("--storage", help="Ray Tune storage (default: runs/ray)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted sweep")
+    return p
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,121 @@
+"""Search spaces: the paper's ablation grids, expanded into one trial spec per run.
+
+Every trial is crossed over tasks x algos x grid values x seeds, and named from those values
+(``metaworld-door-open-preforl-sigma=0.02-seed1``), never randomly, so that a resumed sweep and
+MLflow find the same trial again. Every trial's config is built (and so validated) here, before
+Ray starts anything.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from preforl.config import TrainConfig, parse_value
+from preforl.errors import ConfigError
+from preforl.suites import Suite
+
+ABLATIONS = ("none", "sigma", "lambda", "k", "ratio")
+_SIGMA_METAWORLD = (0.005, 0.01, 0.02, 0.03, 0.05, 0.08)  # Figure 4 left: 0.5% ... 8%
+_SIGMA_OTHER = (0.005, 0.01, 0.02, 0.05)  # Figure 4 right (Adroit); used for the other suites
+GRIDS: dict[str, dict[str, tuple[Any, ...]]] = {
+    "sigma": {"sigma": _SIGMA_METAWORLD},
+    "lambda": {"lam": (0.25, 0.5, 1.0)},  # Table 6
+    "k": {"k": (20, 50, 100, 150), "window": (200,)},  # Table 7: window fixed at 200
+    "ratio": {"ratio": (1, 5, 10, math.inf)},  # Table 5
+}
+# The README's default: a few quick MetaWorld tasks, both algorithms, fits 15 minutes on 2 cores.
+QUICK_TASKS = {"metaworld": ("door-open", "button-press")}
+DEFAULT_SEEDS = {"paper": 5, "quick": 2}
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    key: str  # the trial's name: suite, task, algo, swept values, seed
+    suite: str
+    task: str
+    algo: str
+    seed: int
+    profile: str
+    ablation: str
+    swept: dict[str, Any]  # the grid values of this trial (params that vary in the sweep)
+    values: dict[str, Any]  # every hyperparameter override (swept ones included)
+
+    def config(self, suite: Suite) -> TrainConfig:
+        return suite.config(self.profile, **self.values)
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def ablation_grid(suite: Suite, ablation: str) -> dict[str, tuple[Any, ...]]:
+    if ablation not in ABLATIONS:
+        raise ConfigError(f"unknown ablation {ablation!r}; valid: {', '.join(ABLATIONS)}")
+    if ablation == "none":
+        return {}
+    if ablation == "sigma" and suite.name != "metaworld":
+        return {"sigma": _SIGMA_OTHER}
+    return dict(GRIDS[ablation])
+
+
+def parse_grids(items: list[str]) -> dict[str, tuple[Any, ...]]:
+    """``--grid name=v1,v2`` -> {name: (v1, v2)} with typed values (``hidden`` takes ``;``
+    between settings, e.g. ``hidden=256,256;1024,1024``)."""
+    grids: dict[str, tuple[Any, ...]] = {}
+    for item in items:
+        name, sep, values = item.partition("=")
+        if not sep or not values:
+            raise ConfigError(f"--grid expects name=v1,v2,..., got {item!r}")
+        parts = values.split(";") if name == "hidden" else values.split(",")
+        grids[name.strip()] = tuple(parse_value(name.strip(), v.strip()) for v in parts)
+    return grids
+
+
+def expand_trials(
+    suite: Suite,
+    *,
+    tasks: list[str],
+    algos: list[str],
+    seeds: int,
+    profile: str,
+    ablation: str,
+    overrides: dict[str, Any],
+    grids: dict[str, tuple[Any, ...]],
+    eval_episodes: int | None = None,
+) -> list[TrialSpec]:
+    if seeds < 1:
+        raise ConfigError(f"--seeds must be >= 1, got {seeds}")
+    for task in tasks:
+        suite.check_task(task)
+    grid = {**ablation_grid(suite, ablation), **grids}
+    clash = sorted(set(grid) & set(overrides))
+    if clash:
+        raise ConfigError(f"{', '.join(clash)} is both swept and fixed with --set; drop one")
+    fixed = dict(overrides)
+    if eval_episodes is not None:
+        fixed["eval_episodes"] = eval_episodes
+    names = list(grid)
+    varying = [n for n in names if len(grid[n]) > 1]
+    trials = []
+    for task, algo, combo, seed in itertools.product(
+        tasks, algos, itertools.product(*(grid[n] for n in names)), range(seeds)
+    ):
+        swept = dict(zip(names, combo, strict=True))
+        values = {**fixed, **swept, "algo": algo, "seed": seed}
+        shown = "-".join(f"{n}={_show(swept[n])}" for n in varying)
+        key = "-".join(part for part in (suite.name, task, algo, shown, f"seed{seed}") if part)
+        spec = TrialSpec(key, suite.name, task, algo, seed, profile, ablation,
+                         {n: swept[n] for n in varying}, values)
+        spec.config(suite)  # validates every value before anything starts
+        trials.append(spec)
+    return trials
+
+
+def _show(value: Any) -> str:
+    if isinstance(value, tuple):
+        return "x".join(str(v) for v in value)
+    if isinstance(value, float):
+        return "inf" if value == math.inf else f"{value:g}"
+    return str(value)

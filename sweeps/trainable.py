@@ -1,0 +1,88 @@
+"""The Ray Tune function trainable: one trial = one PREFORL/BC/CPL run.
+
+It trains in chunks of ``eval_every`` steps; after each chunk it evaluates (episodes fanned
+out as Ray tasks when the trial has evaluation bundles) and reports the metrics with a
+checkpoint, so a retried or resumed trial continues from its last report, not from zero. The
+train metrics logged in between travel with the report as ``history`` (the driver's MLflow
+callback logs each point with its own step).
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import ray
+import torch
+from ray import tune
+
+from preforl.data import minari_store
+from preforl.run import evaluator, load_dataset
+from preforl.suites import get_suite
+from preforl.trainer import Trainer
+from sweeps.executor import RayExecutor
+from sweeps.space import TrialSpec
+
+CHECKPOINT_FILE = "checkpoint.pt"
+
+
+class HistoryLogger:
+    """Buffers train/eval metrics until the next report."""
+
+    def __init__(self) -> None:
+        self.points: list[dict[str, Any]] = []
+
+    def log_params(self, params: dict[str, Any]) -> None:
+        pass
+
+    def log_metrics(self, metrics: dict[str, float], step: int) -> None:
+        self.points.append({"step": step, **metrics})
+
+    def log_artifact(self, path: str | Path) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def drain(self) -> list[dict[str, Any]]:
+        points, self.points = self.points, []
+        return points
+
+
+def train_trial(trial: dict[str, Any]) -> None:
+    spec = TrialSpec(**trial["spec"])
+    eval_workers = int(trial["eval_workers"])
+    # Training and evaluation never overlap, so training may use every CPU of the trial.
+    torch.set_num_threads(max(1, int(trial["cpus"]) + eval_workers))
+    suite = get_suite(spec.suite)
+    config = spec.config(suite)
+    dataset = load_dataset(suite, spec.task, algo=config.algo)  # on the node that trains
+    trainer = Trainer(config, dataset, logger=HistoryLogger())
+    checkpoint = tune.get_checkpoint()
+    if checkpoint:
+        with checkpoint.as_directory() as folder:
+            trainer.load(Path(folder) / CHECKPOINT_FILE)
+    evaluate = evaluator(suite, spec.task, config, RayExecutor() if eval_workers else None,
+                         jobs=max(1, eval_workers)) if config.eval_episodes else None
+    info = {"dataset_id": dataset.dataset_id, "node_id": ray.get_runtime_context().get_node_id(),
+            "device": str(trainer.device)}
+    if not checkpoint:
+        info["dataset_digest"] = minari_store.dataset_digest(dataset.dataset_id)
+    interval = max(1, config.eval_every or config.steps)
+    done = checkpoint is not None and trainer.step >= config.steps
+    while not done:
+        started = time.perf_counter()
+        target = min(config.steps, (trainer.step // interval + 1) * interval)
+        metrics = trainer.fit(until=target)
+        timing = {"train_seconds": time.perf_counter() - started}
+        if evaluate:
+            metrics.update(trainer.run_evaluation(evaluate))
+            timing["eval_seconds"] = time.perf_counter() - started - timing["train_seconds"]
+        with tempfile.TemporaryDirectory() as folder:
+            trainer.save(Path(folder) / CHECKPOINT_FILE)
+            tune.report({**metrics, **info, **timing, "step": trainer.step,
+                         "history": trainer.logger.drain()},
+                        checkpoint=tune.Checkpoint.from_directory(folder))
+        done = trainer.step >= config.steps

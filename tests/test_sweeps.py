@@ -1,0 +1,202 @@
+"""The sweep service on local 2-core Ray with a sqlite MLflow store in a temp dir."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mlflow import MlflowClient
+
+from preforl.errors import ConfigError
+from preforl.suites import get_suite
+from sweeps.run import main
+from sweeps.space import expand_trials, parse_grids
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--suite", "metaworld", "--tasks", "button-press", "--profile", "quick",
+        "--set", "steps=20", "--set", "eval_every=10", "--set", "hidden=16,16",
+        "--set", "batch_size=8", "--set", "k=20", "--set", "window=40", "--set", "log_every=5",
+        "--eval-episodes", "2"]
+LOCAL = [*TINY, "--num-cpus", "2"]
+
+
+# -- search spaces ----------------------------------------------------------------------------
+def test_ablation_grids_cross_tasks_algos_and_seeds():
+    suite = get_suite("metaworld")
+    trials = expand_trials(suite, tasks=["door-open", "hammer"], algos=["preforl", "bc"], seeds=3,
+                           profile="quick", ablation="sigma", overrides={}, grids={})
+    assert len(trials) == 2 * 2 * 6 * 3
+    assert len({t.key for t in trials}) == len(trials)
+    assert trials[0].key == "metaworld-door-open-preforl-sigma=0.005-seed0"
+    assert {t.values["sigma"] for t in trials} == {0.005, 0.01, 0.02, 0.03, 0.05, 0.08}
+    k = expand_trials(suite, tasks=["hammer"], algos=["preforl"], seeds=1, profile="paper",
+                      ablation="k", overrides={}, grids={})
+    assert [(t.values["k"], t.values["window"]) for t in k] == [(20, 200), (50, 200), (100, 200),
+                                                               (150, 200)]
+    assert "window" not in k[0].swept  # fixed at 200, not part of the name
+    ratio = expand_trials(suite, tasks=["hammer"], algos=["preforl"], seeds=1, profile="quick",
+                          ablation="ratio", overrides={}, grids=parse_grids(["alpha=0.1,1"]))
+    assert len(ratio) == 8 and ratio[-1].key.endswith("ratio=inf-alpha=1-seed0")
+
+
+def test_grid_and_set_values_are_validated_before_anything_runs():
+    suite = get_suite("metaworld")
+    with pytest.raises(ConfigError, match="lam must be in"):
+        expand_trials(suite, tasks=["hammer"], algos=["preforl"], seeds=1, profile="quick",
+                      ablation="none", overrides={}, grids=parse_grids(["lam=0.5,2"]))
+    with pytest.raises(ConfigError, match="both swept and fixed"):
+        expand_trials(suite, tasks=["hammer"], algos=["preforl"], seeds=1, profile="quick",
+                      ablation="lambda", overrides={"lam": "0.5"}, grids={})
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["--suite", "metaworld", "--tasks", "dance"], "unknown task 'dance'"),
+    (["--suite", "metaworld", "--seeds", "0"], "--seeds must be >= 1"),
+    (["--suite", "metaworld", "--algos", "dqn"], "unknown algo dqn"),
+    (["--suite", "metaworld", "--set", "sigmaa=1"], "unknown hyperparameter sigmaa"),
+    (["--suite", "metaworld", "--tracking-uri", "http://127.0.0.1:9"],
+     "cannot reach the MLflow tracking server"),
+])
+def test_bad_input_fails_before_any_trial(argv, fragment, capsys, tmp_path):
+    assert main([*argv, "--storage", str(tmp_path / "ray")]) == 2
+    assert fragment in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [["--suite", "atari"], ["--suite", "metaworld", "--ablation", "x"]])
+def test_unknown_suite_or_ablation_lists_choices(argv, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err
+
+
+def test_unreachable_ray_address(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "sweeps/run.py", "--suite", "metaworld", "--address", "127.0.0.1:1",
+         "--storage", str(tmp_path / "ray"), "--tracking-uri", f"sqlite:///{tmp_path}/m.db"],
+        cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "cannot connect to the Ray cluster at '127.0.0.1:1'" in proc.stderr
+
+
+# -- real sweeps on local Ray -----------------------------------------------------------------
+@pytest.fixture(scope="module")
+def local_ray(tmp_path_factory):
+    import ray
+
+    datasets = tmp_path_factory.mktemp("datasets")
+    saved = {k: os.environ.get(k) for k in ("MINARI_DATASETS_PATH", "PYTHONPATH")}
+    os.environ["MINARI_DATASETS_PATH"] = str(datasets)  # inherited by Ray's workers
+    os.environ["PYTHONPATH"] = str(ROOT)
+    ray.init(num_cpus=2, include_dashboard=False)
+    yield
+    ray.shutdown()
+    for key, value in saved.items():
+        if value is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = value
+
+
+def children(uri, experiment):
+    client = MlflowClient(uri)
+    exp = client.get_experiment_by_name(experiment)
+    runs = client.search_runs([exp.experiment_id])
+    parents = [r for r in runs if "sweep" in r.data.tags]
+    kids = [r for r in runs if "trial_key" in r.data.tags]
+    assert len(parents) == 1
+    assert all(r.data.tags["mlflow.parentRunId"] == parents[0].info.run_id for r in kids)
+    return client, kids
+
+
+def test_small_ablation_sweep_logs_every_trial(local_ray, tmp_path, capsys):
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    assert main([*LOCAL, "--algos", "preforl", "--grid", "sigma=0.01,0.05", "--seeds", "2",
+                 "--storage", str(tmp_path / "ray"), "--tracking-uri", uri,
+                 "--experiment", "abl"]) == 0
+    out = capsys.readouterr().out
+    assert "| button-press | preforl | sigma=0.01 |" in out and "2/2 |" in out
+    client, kids = children(uri, "abl")
+    assert sorted(r.info.run_name for r in kids) == [
+        f"metaworld-button-press-preforl-sigma={s}-seed{n}" for s in ("0.01", "0.05")
+        for n in (0, 1)]
+    for run in kids:
+        assert run.info.status == "FINISHED"
+        assert run.data.tags["suite"] == "metaworld" and run.data.tags["algo"] == "preforl"
+        assert run.data.params["sigma"] in ("0.01", "0.05") and run.data.params["k"] == "20"
+        assert run.data.params["dataset_id"].startswith("metaworld/button-press/")
+        assert not any(p.startswith("config/") for p in run.data.params)
+        steps = [m.step for m in client.get_metric_history(run.info.run_id, "eval/score")]
+        assert steps == [10, 20]
+        assert [m.step for m in client.get_metric_history(run.info.run_id, "train/loss")] == \
+            [5, 10, 15, 20]
+        assert run.inputs.dataset_inputs[0].dataset.digest
+        artifacts = [a.path for a in client.list_artifacts(run.info.run_id, "checkpoint")]
+        assert artifacts == ["checkpoint/checkpoint.pt"]
+
+
+def crash_once_trainable(trial):
+    """train_trial, but the first attempt dies right after its first report."""
+    from ray import tune
+
+    from sweeps.trainable import train_trial
+
+    marker = Path(tune.get_context().get_trial_dir()).parent / "crashed"
+    report = tune.report
+
+    def report_then_crash(metrics, checkpoint=None):
+        report(metrics, checkpoint=checkpoint)
+        if not marker.exists():
+            marker.write_text(str(metrics["step"]))
+            raise RuntimeError("injected crash")
+
+    tune.report = report_then_crash
+    try:
+        train_trial(trial)
+    finally:
+        tune.report = report
+
+
+def test_crashed_trial_is_retried_from_its_checkpoint(local_ray, tmp_path):
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    storage = tmp_path / "ray"
+    assert main([*LOCAL, "--algos", "bc", "--seeds", "1", "--storage", str(storage),
+                 "--tracking-uri", uri, "--experiment", "crash"],
+                trainable=crash_once_trainable) == 0
+    assert (storage / "crash" / "crashed").read_text() == "10"
+    results = [json.loads(line) for line in
+               (storage / "crash" / "metaworld-button-press-bc-seed0" / "result.json")
+               .read_text().splitlines()]
+    assert [r["step"] for r in results] == [10, 20]  # the retry went on from step 10
+    _, kids = children(uri, "crash")
+    assert len(kids) == 1 and kids[0].info.status == "FINISHED"
+
+
+@pytest.mark.slow
+def test_killed_sweep_resumes_with_one_run_per_trial(tmp_path):
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    env = {**os.environ, "MINARI_DATASETS_PATH": str(tmp_path / "datasets"),
+           "PYTHONPATH": str(ROOT)}
+    argv = [sys.executable, "sweeps/run.py", *LOCAL, "--set", "steps=60", "--algos",
+            "preforl,bc", "--seeds", "2", "--storage", str(tmp_path / "ray"),
+            "--tracking-uri", uri, "--experiment", "kill"]
+    driver = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 300
+    state = tmp_path / "ray" / "kill"
+    while time.time() < deadline and not list(state.glob("*/checkpoint_000001")):
+        time.sleep(1)
+    os.killpg(driver.pid, signal.SIGKILL)
+    driver.wait()
+    subprocess.run(["ray", "stop", "--force"], capture_output=True)
+    resumed = subprocess.run([*argv, "--resume"], cwd=ROOT, env=env, capture_output=True,
+                             text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    _, kids = children(uri, "kill")
+    assert sorted(r.info.run_name for r in kids) == sorted(
+        f"metaworld-button-press-{a}-seed{s}" for a in ("preforl", "bc") for s in (0, 1))
+    assert all(r.info.status == "FINISHED" for r in kids)

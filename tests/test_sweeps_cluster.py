@@ -1,0 +1,39 @@
+"""A sweep on a two-node Ray cluster (``ray.cluster_utils.Cluster``) uses both nodes."""
+
+from pathlib import Path
+
+import pytest
+from mlflow import MlflowClient
+
+from sweeps.run import main
+from tests.test_sweeps import TINY
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def two_nodes(tmp_path, monkeypatch):
+    import ray
+    from ray.cluster_utils import Cluster
+
+    ray.shutdown()
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
+    monkeypatch.setenv("PYTHONPATH", str(ROOT))
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 2})
+    cluster.add_node(num_cpus=2)
+    cluster.wait_for_nodes()
+    yield cluster
+    ray.shutdown()
+    cluster.shutdown()
+
+
+def test_trials_run_on_both_nodes(two_nodes, tmp_path):
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    assert main([*TINY, "--algos", "preforl,bc", "--seeds", "2", "--address", two_nodes.address,
+                 "--storage", str(tmp_path / "ray"), "--tracking-uri", uri,
+                 "--experiment", "cluster"]) == 0
+    client = MlflowClient(uri)
+    runs = client.search_runs([client.get_experiment_by_name("cluster").experiment_id],
+                              "tags.trial_key != ''")
+    assert len(runs) == 4 and all(r.info.status == "FINISHED" for r in runs)
+    assert len({r.data.tags["node_id"] for r in runs}) == 2

@@ -1,0 +1,144 @@
+"""MLflow adapter for ``preforl.logger.Logger``, and the run schema of DESIGN.md.
+
+mlflow is imported only in ``tracking/``. Runs are found again by tags, never by random names:
+a sweep's parent run by ``sweep``, a trial's child run by ``trial_key`` under its parent, so a
+resumed sweep continues the same runs instead of creating duplicates.
+
+Schema: one parent run per sweep, one child run per trial (tag ``mlflow.parentRunId``), tagged
+``suite``, ``task``, ``algo``, ``ablation``; params are the hyperparameters plus ``dataset_id``;
+metrics ``train/*`` and ``eval/*`` with their gradient step.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+from mlflow import MlflowClient
+from mlflow.entities import Dataset, DatasetInput, Metric, Param, RunTag
+from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
+
+from preforl.errors import PreforlError
+
+DEFAULT_TRACKING_URI = "sqlite:///runs/mlflow.db"
+_BATCH = 900  # MLflow accepts at most 1000 metrics per log_batch
+
+
+class TrackingError(PreforlError):
+    """The tracking server cannot be reached or used."""
+
+
+class MlflowLogger:
+    """Writes one run's params, metrics and artifacts through an ``MlflowClient``."""
+
+    def __init__(self, client: MlflowClient, run_id: str) -> None:
+        self.client = client
+        self.run_id = run_id
+
+    def log_params(self, params: dict[str, Any]) -> None:
+        logged = self.client.get_run(self.run_id).data.params
+        fresh = [Param(k, _param_value(v)) for k, v in params.items() if k not in logged]
+        for i in range(0, len(fresh), 100):
+            self.client.log_batch(self.run_id, params=fresh[i : i + 100])
+
+    def log_metrics(self, metrics: dict[str, float], step: int) -> None:
+        now = int(time.time() * 1000)
+        entries = [Metric(k, float(v), now, int(step)) for k, v in metrics.items()]
+        for i in range(0, len(entries), _BATCH):
+            self.client.log_batch(self.run_id, metrics=entries[i : i + _BATCH])
+
+    def log_artifact(self, path: str | Path, artifact_path: str | None = None) -> None:
+        path = Path(path)
+        if path.is_dir():
+            self.client.log_artifacts(self.run_id, str(path), artifact_path)
+        else:
+            self.client.log_artifact(self.run_id, str(path), artifact_path)
+
+    def set_tags(self, tags: dict[str, Any]) -> None:
+        self.client.log_batch(self.run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()])
+
+    def log_dataset(self, dataset_id: str, digest: str, source: str) -> None:
+        dataset = Dataset(name=dataset_id, digest=digest, source_type="minari",
+                          source=json.dumps({"uri": source}))
+        self.client.log_inputs(self.run_id, datasets=[DatasetInput(dataset)])
+
+    def log_config(self, config: dict[str, Any]) -> None:
+        """The resolved config as ``config.json``, next to the flat params."""
+        self.client.log_dict(self.run_id, config, "config.json")
+
+    def finish(self, status: str = "FINISHED") -> None:
+        self.client.set_terminated(self.run_id, status)
+
+    def close(self) -> None:
+        pass
+
+
+def make_client(tracking_uri: str) -> MlflowClient:
+    """A client for ``tracking_uri``, checked first: an unreachable server fails at once with
+    a message, instead of retrying for minutes inside the first logging call."""
+    if tracking_uri.startswith(("http://", "https://")):
+        try:
+            with urllib.request.urlopen(tracking_uri.rstrip("/") + "/health", timeout=5) as reply:
+                reply.read()
+        except (urllib.error.URLError, OSError) as error:
+            reason = getattr(error, "reason", error)
+            raise TrackingError(
+                f"cannot reach the MLflow tracking server at {tracking_uri} ({reason}); start it "
+                f"(mlflow server --host 127.0.0.1 --port PORT ...) or pass another --tracking-uri"
+            ) from None
+    elif tracking_uri.startswith("sqlite:///"):
+        Path(tracking_uri.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+    return MlflowClient(tracking_uri=tracking_uri)
+
+
+def experiment_id(client: MlflowClient, name: str) -> str:
+    experiment = client.get_experiment_by_name(name)
+    return experiment.experiment_id if experiment else client.create_experiment(name)
+
+
+def find_or_create_run(
+    client: MlflowClient,
+    experiment: str,
+    *,
+    key_tag: str,
+    key: str,
+    run_name: str,
+    tags: dict[str, Any],
+    parent_run_id: str | None = None,
+) -> MlflowLogger:
+    """The run tagged ``key_tag = key`` (under ``parent_run_id``), created if there is none;
+    a run found again is set back to RUNNING."""
+    filters = [f"tags.{key_tag} = '{key}'"]
+    if parent_run_id:
+        filters.append(f"tags.`{MLFLOW_PARENT_RUN_ID}` = '{parent_run_id}'")
+    found = client.search_runs([experiment], " and ".join(filters), max_results=1)
+    if found:
+        client.update_run(found[0].info.run_id, status="RUNNING")
+        return MlflowLogger(client, found[0].info.run_id)
+    all_tags = {key_tag: key, MLFLOW_RUN_NAME: run_name, **tags}
+    if parent_run_id:
+        all_tags[MLFLOW_PARENT_RUN_ID] = parent_run_id
+    run = client.create_run(experiment, tags={k: str(v) for k, v in all_tags.items()},
+                            run_name=run_name)
+    return MlflowLogger(client, run.info.run_id)
+
+
+def git_commit() -> str:
+    """The commit of the working tree this code runs from ('unknown' outside git)."""
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).resolve().parent, timeout=5,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _param_value(value: Any) -> str:
+    if isinstance(value, (list, tuple)):
+        return ",".join(str(v) for v in value)
+    return str(value)
