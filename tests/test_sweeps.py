@@ -176,7 +176,6 @@ def test_crashed_trial_is_retried_from_its_checkpoint(local_ray, tmp_path):
     assert len(kids) == 1 and kids[0].info.status == "FINISHED"
 
 
-@pytest.mark.slow
 def test_killed_sweep_resumes_with_one_run_per_trial(tmp_path):
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     env = {**os.environ, "MINARI_DATASETS_PATH": str(tmp_path / "datasets"),

@@ -97,8 +97,18 @@ def make_client(tracking_uri: str) -> MlflowClient:
 
 
 def experiment_id(client: MlflowClient, name: str) -> str:
+    """The experiment's id, created if needed. With a sqlite store its artifacts go next to
+    the database (``<db folder>/mlartifacts/<name>``), not into ``./mlruns`` of whatever
+    folder the sweep was started from."""
     experiment = client.get_experiment_by_name(name)
-    return experiment.experiment_id if experiment else client.create_experiment(name)
+    if experiment:
+        return experiment.experiment_id
+    location = None
+    uri = client.tracking_uri
+    if uri.startswith("sqlite:///"):
+        location = (Path(uri.removeprefix("sqlite:///")).resolve().parent / "mlartifacts" /
+                    name).as_uri()
+    return client.create_experiment(name, artifact_location=location)
 
 
 def find_or_create_run(
