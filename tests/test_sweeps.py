@@ -1,5 +1,6 @@
 """The sweep service on local 2-core Ray with a sqlite MLflow store in a temp dir."""
 
+import contextlib
 import json
 import os
 import signal
@@ -176,7 +177,33 @@ def test_crashed_trial_is_retried_from_its_checkpoint(local_ray, tmp_path):
     assert len(kids) == 1 and kids[0].info.status == "FINISHED"
 
 
-def test_killed_sweep_resumes_with_one_run_per_trial(tmp_path):
+def always_failing_seed1_trainable(trial):
+    from sweeps.trainable import train_trial
+
+    if trial["spec"]["seed"] == 1:
+        raise ValueError("seed 1 is broken on purpose")
+    train_trial(trial)
+
+
+def test_failing_trial_is_reported_and_the_others_finish(local_ray, tmp_path, capsys):
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    assert main([*LOCAL, "--algos", "bc", "--seeds", "2", "--max-failures", "1",
+                 "--storage", str(tmp_path / "ray"), "--tracking-uri", uri,
+                 "--experiment", "fail"], trainable=always_failing_seed1_trainable) == 1
+    captured = capsys.readouterr()
+    assert "FAILED metaworld-button-press-bc-seed1" in captured.err
+    assert "seed 1 is broken on purpose" in captured.err
+    assert "| button-press | bc | - |" in captured.out and "1/2 |" in captured.out
+    _, kids = children(uri, "fail")
+    status = {r.info.run_name: r.info.status for r in kids}
+    assert status == {"metaworld-button-press-bc-seed0": "FINISHED",
+                      "metaworld-button-press-bc-seed1": "FAILED"}
+    failed = next(r for r in kids if r.info.status == "FAILED")
+    assert "seed 1 is broken on purpose" in failed.data.tags["error"]
+
+
+@pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGKILL])
+def test_killed_sweep_resumes_with_one_run_per_trial(tmp_path, stop):
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     env = {**os.environ, "MINARI_DATASETS_PATH": str(tmp_path / "datasets"),
            "PYTHONPATH": str(ROOT)}
@@ -189,9 +216,12 @@ def test_killed_sweep_resumes_with_one_run_per_trial(tmp_path):
     state = tmp_path / "ray" / "kill"
     while time.time() < deadline and not list(state.glob("*/checkpoint_000001")):
         time.sleep(1)
-    os.killpg(driver.pid, signal.SIGKILL)
+    if stop == signal.SIGINT:
+        driver.send_signal(signal.SIGINT)  # Ctrl-C: Tune saves its state and stops
+        driver.wait(timeout=120)
+    with contextlib.suppress(ProcessLookupError):  # the driver and its local Ray processes
+        os.killpg(driver.pid, signal.SIGKILL)
     driver.wait()
-    subprocess.run(["ray", "stop", "--force"], capture_output=True)
     resumed = subprocess.run([*argv, "--resume"], cwd=ROOT, env=env, capture_output=True,
                              text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
