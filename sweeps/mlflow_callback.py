@@ -22,7 +22,7 @@ from tracking.mlflow_logger import (
     make_client,
 )
 
-_INFO_KEYS = ("dataset_id", "node_id", "device")
+_INFO_KEYS = ("dataset_id", "node_id", "device", "gpu_ids")
 
 
 class MlflowSweepCallback(tune.Callback):

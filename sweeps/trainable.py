@@ -66,8 +66,10 @@ def train_trial(trial: dict[str, Any]) -> None:
             trainer.load(Path(folder) / CHECKPOINT_FILE)
     evaluate = evaluator(suite, spec.task, config, RayExecutor() if eval_workers else None,
                          jobs=max(1, eval_workers)) if config.eval_episodes else None
-    info = {"dataset_id": dataset.dataset_id, "node_id": ray.get_runtime_context().get_node_id(),
-            "device": str(trainer.device)}
+    context = ray.get_runtime_context()
+    info = {"dataset_id": dataset.dataset_id, "node_id": context.get_node_id(),
+            "device": str(trainer.device),
+            "gpu_ids": ",".join(str(g) for g in context.get_accelerator_ids().get("GPU", []))}
     if not checkpoint:
         info["dataset_digest"] = minari_store.dataset_digest(dataset.dataset_id)
     interval = max(1, config.eval_every or config.steps)
