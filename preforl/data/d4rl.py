@@ -32,20 +32,10 @@ import numpy as np
 from gymnasium.envs.registration import EnvSpec
 
 from preforl.data.minari_store import _missing, dataset_path, flatten_observations
+from preforl.data.seeds import eval_seeds as eval_seeds  # re-exported: the shared range
 from preforl.errors import DatasetError
 
-EVAL_SEED_BASE = 1_000_000
-SEED_BLOCK = 10_000
-
 gym.register_envs(gymnasium_robotics)
-
-
-def eval_seeds(n: int, seed: int = 0) -> list[int]:
-    """Reset seeds of ``n`` evaluation episodes for run seed ``seed``."""
-    if n < 0 or n > SEED_BLOCK or seed < 0:
-        raise ValueError(f"need 0 <= n <= {SEED_BLOCK} and a seed >= 0, got n={n}, seed={seed}")
-    start = EVAL_SEED_BASE + seed * SEED_BLOCK
-    return list(range(start, start + n))
 
 
 def _metadata_file(dataset_id: str):

@@ -68,6 +68,7 @@ from preforl.data.minari_store import (
     success_from_infos,
     write_dataset,
 )
+from preforl.data.seeds import eval_seeds as eval_seeds  # re-exported: the shared range
 from preforl.data.trajectories import DatasetError, Episode, TrajectoryDataset
 
 gym.register_envs(gymnasium_robotics)
@@ -83,8 +84,6 @@ DEFAULT_GOALS = 1000
 NOISE = 0.5
 RELABEL_FRACTION = 1 / 3
 RELABEL_CLEARANCE = 0.5
-EVAL_SEED_BASE = 1_000_000
-SEED_BLOCK = 10_000
 
 
 def env_id(task: str) -> str:
@@ -164,16 +163,6 @@ def make_eval_env(task: str, max_episode_steps: int | None = None) -> gym.Env:
     return GoalCounting(env, START_CELLS[task])
 
 
-def _seed_block(base: int, block: int, n: int) -> list[int]:
-    if n < 0 or n > SEED_BLOCK or block < 0:
-        raise ValueError(f"need 0 <= n <= {SEED_BLOCK} and a seed >= 0, got n={n}, seed={block}")
-    return list(range(base + block * SEED_BLOCK, base + block * SEED_BLOCK + n))
-
-
-def eval_seeds(n: int, seed: int = 0) -> list[int]:
-    """Reset seeds of ``n`` evaluation episodes for run seed ``seed`` (above any data seed used
-    here: data seeds are small integers that seed one run each)."""
-    return _seed_block(EVAL_SEED_BASE, seed, n)
 
 
 # --- data generation -------------------------------------------------------------------------

@@ -53,14 +53,15 @@ from preforl.data.minari_store import (
     success_from_infos,
     write_dataset,
 )
+from preforl.data.seeds import EVAL_SEED_BASE, seed_block
+from preforl.data.seeds import SEED_BLOCK as SEED_BLOCK  # re-exported: the shared seed ranges
+from preforl.data.seeds import eval_seeds as eval_seeds
 from preforl.data.trajectories import DatasetError, TrajectoryDataset
 
 ENV_ID = "preforl/MetaWorld-v0"
 MAX_EPISODE_STEPS = 500
 HOLD_STEPS = 25
 DEMO_SEED_BASE = 0
-EVAL_SEED_BASE = 1_000_000
-SEED_BLOCK = 10_000
 TASKS: tuple[str, ...] = (
     "hammer", "peg-insert-side", "peg-unplug-side", "soccer", "window-open", "sweep",
     "disassemble", "box-close", "lever-pull", "drawer-open", "push-wall", "button-press",
@@ -123,23 +124,9 @@ def make_env(task: str, render_mode: str | None = None, **kwargs: Any) -> gym.En
     return gym.make(ENV_ID, task=task, render_mode=render_mode, **kwargs)
 
 
-def _seed_block(base: int, block: int, n: int, limit: int | None) -> list[int]:
-    if n < 0 or n > SEED_BLOCK or block < 0:
-        raise ValueError(f"need 0 <= n <= {SEED_BLOCK} and a seed >= 0, got n={n}, seed={block}")
-    start = base + block * SEED_BLOCK
-    if limit is not None and start + n > limit:
-        raise ValueError(f"seed {block} is past the demonstration seed range")
-    return list(range(start, start + n))
-
-
 def demo_seeds(n: int, base_seed: int = 0) -> list[int]:
     """Reset seeds of the ``n`` demonstrations of a dataset collected with ``base_seed``."""
-    return _seed_block(DEMO_SEED_BASE, base_seed, n, EVAL_SEED_BASE)
-
-
-def eval_seeds(n: int, seed: int = 0) -> list[int]:
-    """Reset seeds of ``n`` evaluation episodes for run seed ``seed``; disjoint from demos."""
-    return _seed_block(EVAL_SEED_BASE, seed, n, None)
+    return seed_block(DEMO_SEED_BASE, base_seed, n, EVAL_SEED_BASE)
 
 
 def scripted_episode(
