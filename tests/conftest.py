@@ -33,3 +33,26 @@ def make_toy_dataset(n_success=16, n_failure=8, length=60, seed=0, short_every=0
 @pytest.fixture
 def toy_dataset():
     return make_toy_dataset()
+
+
+def assert_matches_one_env_loop(make_env, obs_dim, act_dim, seeds, **options):
+    """Vectorised evaluation of a small random policy against one env per episode; returns the
+    vectorised records. Batched and single-row float32 matmuls round differently, so returns
+    agree closely rather than exactly."""
+    import torch
+
+    from preforl.evaluate import EvalJob, PolicySnapshot, evaluate_policy, run_episodes
+    from preforl.policy import MLPPolicy
+
+    policy = MLPPolicy(obs_dim, act_dim, (16,), kind="fixed_var",
+                       action_low=-torch.ones(act_dim), action_high=torch.ones(act_dim))
+    stop = options.pop("stop_on_success", False)
+    vectorised = evaluate_policy(policy, make_env, seeds, stop_on_success=stop, **options)
+    snapshot = PolicySnapshot.of(policy)
+    single = [run_episodes(EvalJob(make_env, snapshot, (s,), num_envs=1, stop_on_success=stop))[0]
+              for s in seeds]
+    assert [r.seed for r in vectorised] == list(seeds)
+    for a, b in zip(vectorised, single, strict=True):
+        assert (a.seed, a.length, a.success) == (b.seed, b.length, b.success)
+        assert a.episode_return == pytest.approx(b.episode_return, rel=1e-5, abs=1e-9)
+    return vectorised

@@ -4,12 +4,10 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from preforl.__main__ import main
 from preforl.data import metaworld
-from preforl.evaluate import EvalJob, PolicySnapshot, evaluate_policy, run_episodes
-from preforl.policy import MLPPolicy
+from tests.conftest import assert_matches_one_env_loop
 
 TASK = "button-press"  # short scripted demos: fast to collect
 
@@ -50,16 +48,6 @@ def test_train_command_end_to_end_and_resume(datasets, tmp_path, capsys):
 
 
 def test_vectorised_evaluation_matches_the_one_env_loop():
-    policy = MLPPolicy(39, 4, (16,), kind="fixed_var", action_low=-torch.ones(4),
-                       action_high=torch.ones(4))
-    seeds = metaworld.eval_seeds(5, seed=3)
-    make_env = lambda: metaworld.make_env(TASK)  # noqa: E731
-    vectorised = evaluate_policy(policy, make_env, seeds, num_envs=3, jobs=2)
-    snapshot = PolicySnapshot.of(policy)
-    one_by_one = [run_episodes(EvalJob(make_env, snapshot, (s,), num_envs=1))[0] for s in seeds]
-    assert [r.seed for r in vectorised] == seeds
-    # Batched and single-row float32 matmuls round differently; the rollouts agree closely.
-    for a, b in zip(vectorised, one_by_one, strict=True):
-        assert (a.seed, a.success, a.length) == (b.seed, b.success, b.length)
-        assert a.episode_return == pytest.approx(b.episode_return, rel=1e-5)
-    assert all(r.length == metaworld.MAX_EPISODE_STEPS for r in vectorised if not r.success)
+    records = assert_matches_one_env_loop(lambda: metaworld.make_env(TASK), 39, 4,  # noqa: E731
+                                          metaworld.eval_seeds(5, seed=3), num_envs=3, jobs=2)
+    assert all(r.length == metaworld.MAX_EPISODE_STEPS for r in records if not r.success)

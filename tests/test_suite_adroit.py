@@ -6,13 +6,12 @@ import pickle
 
 import numpy as np
 import pytest
-import torch
 
 from preforl import suites
 from preforl.__main__ import main
 from preforl.data import adroit, d4rl
-from preforl.evaluate import EpisodeRecord, EvalJob, PolicySnapshot, evaluate_policy, run_episodes
-from preforl.policy import MLPPolicy
+from preforl.evaluate import EpisodeRecord
+from tests.conftest import assert_matches_one_env_loop
 from tests.minari_fixtures import rollout_dataset
 
 REFS = {"ref_min_score": -50.0, "ref_max_score": 3000.0}
@@ -135,13 +134,5 @@ def test_no_successful_trajectory_is_refused(root, tmp_path, capsys):
 
 def test_vectorised_evaluation_matches_the_one_env_loop(root):
     door_human()
-    make_env = adroit.env_factory("door-human")
-    policy = MLPPolicy(39, 28, (16,), kind="fixed_var", action_low=-torch.ones(28),
-                       action_high=torch.ones(28))
-    seeds = d4rl.eval_seeds(3, seed=1)
-    vectorised = evaluate_policy(policy, make_env, seeds, num_envs=2)
-    snapshot = PolicySnapshot.of(policy)
-    single = [run_episodes(EvalJob(make_env, snapshot, (s,), num_envs=1))[0] for s in seeds]
-    for a, b in zip(vectorised, single, strict=True):
-        assert (a.seed, a.length, a.success) == (b.seed, b.length, b.success)
-        assert a.episode_return == pytest.approx(b.episode_return, rel=1e-5)
+    assert_matches_one_env_loop(adroit.env_factory("door-human"), 39, 28, d4rl.eval_seeds(3, seed=1),
+                                num_envs=2)

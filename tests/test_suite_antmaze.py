@@ -7,13 +7,11 @@ import pickle
 
 import numpy as np
 import pytest
-import torch
 
 from preforl import suites
 from preforl.__main__ import main
 from preforl.data import antmaze, d4rl
-from preforl.evaluate import EvalJob, PolicySnapshot, evaluate_policy, run_episodes
-from preforl.policy import MLPPolicy
+from tests.conftest import assert_matches_one_env_loop
 from tests.minari_fixtures import rollout_dataset
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*AntMaze_UMaze-v4 is out of date")
@@ -79,14 +77,5 @@ def test_missing_dataset_names_the_download_command(root, tmp_path, capsys):
 
 def test_vectorised_evaluation_matches_the_one_env_loop(root):
     umaze_diverse()
-    make_env = antmaze.env_factory("umaze-diverse")
-    policy = MLPPolicy(29, 8, (16,), kind="fixed_var", action_low=-torch.ones(8),
-                       action_high=torch.ones(8))
-    seeds = d4rl.eval_seeds(3, seed=0)
-    vectorised = evaluate_policy(policy, make_env, seeds, num_envs=2, stop_on_success=True)
-    snapshot = PolicySnapshot.of(policy)
-    single = [run_episodes(EvalJob(make_env, snapshot, (s,), num_envs=1, stop_on_success=True))[0]
-              for s in seeds]
-    for a, b in zip(vectorised, single, strict=True):
-        assert (a.seed, a.length, a.success) == (b.seed, b.length, b.success)
-        assert a.episode_return == pytest.approx(b.episode_return, rel=1e-5, abs=1e-9)
+    assert_matches_one_env_loop(antmaze.env_factory("umaze-diverse"), 29, 8, d4rl.eval_seeds(3, seed=0),
+                                num_envs=2, stop_on_success=True)

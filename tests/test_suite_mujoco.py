@@ -8,15 +8,14 @@ import os
 import minari
 import numpy as np
 import pytest
-import torch
 
 from preforl import suites
 from preforl.__main__ import main
 from preforl.data import d4rl, mujoco
 from preforl.data.minari_store import dataset_exists
 from preforl.data.trajectories import DatasetError
-from preforl.evaluate import EpisodeRecord, EvalJob, PolicySnapshot, evaluate_policy, run_episodes
-from preforl.policy import MLPPolicy
+from preforl.evaluate import EpisodeRecord
+from tests.conftest import assert_matches_one_env_loop
 from tests.minari_fixtures import rollout_dataset
 
 
@@ -129,14 +128,5 @@ def test_no_episode_above_the_threshold_is_refused(root):
 
 def test_vectorised_evaluation_matches_the_one_env_loop(root):
     hopper()
-    make_env = mujoco.env_factory("hopper-medium")
-    policy = MLPPolicy(11, 3, (16,), kind="fixed_var", action_low=-torch.ones(3),
-                       action_high=torch.ones(3))
-    seeds = d4rl.eval_seeds(3, seed=2)
-    vectorised = evaluate_policy(policy, make_env, seeds, num_envs=2, jobs=2)
-    snapshot = PolicySnapshot.of(policy)
-    single = [run_episodes(EvalJob(make_env, snapshot, (s,), num_envs=1))[0] for s in seeds]
-    assert [r.seed for r in vectorised] == seeds
-    for a, b in zip(vectorised, single, strict=True):
-        assert (a.seed, a.length) == (b.seed, b.length)
-        assert a.episode_return == pytest.approx(b.episode_return, rel=1e-5)
+    assert_matches_one_env_loop(mujoco.env_factory("hopper-medium"), 11, 3, d4rl.eval_seeds(3, seed=2),
+                                num_envs=2, jobs=2)
