@@ -19,8 +19,6 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
-
 from preforl.config import ALGOS, parse_assignments  # noqa: E402
 from preforl.errors import ConfigError, PreforlError  # noqa: E402
 from preforl.suites import PROFILES, SUITES, get_suite  # noqa: E402
@@ -33,6 +31,7 @@ from sweeps.space import (  # noqa: E402
     parse_grids,
 )
 from tracking.mlflow_logger import DEFAULT_TRACKING_URI, make_client  # noqa: E402
+from tracking.tables import mean_std  # noqa: E402
 
 
 def main(argv: list[str] | None = None, trainable: Any = None) -> int:
@@ -122,7 +121,22 @@ def _tune(args: argparse.Namespace, suite: str, trials: list[TrialSpec], experim
         print(f"FAILED {spec.key}: {str(error).strip().splitlines()[-1]}", file=sys.stderr)
     print(f"\nMLflow: experiment {experiment!r} at {tracking_uri}\n  mlflow ui "
           f"--backend-store-uri {tracking_uri}\nRay results: {storage / experiment}")
+    _write_report(tracking_uri, experiment,
+                  Path(args.report_dir) if args.report_dir else storage.parent / "reports" / experiment)
     return 1 if failed else 0
+
+
+def _write_report(tracking_uri: str, experiment: str, out: Path) -> None:
+    """The paper's tables and figures for this sweep (also logged to its parent run)."""
+    from tracking.report import build_report
+
+    try:
+        report = build_report(tracking_uri, [experiment], out)
+    except PreforlError as error:
+        print(f"report not built: {error}", file=sys.stderr)
+        return
+    print(f"Report: {report.markdown} and {report.html}\n  rebuild: python -m tracking.report "
+          f"--tracking-uri {tracking_uri} --experiment {experiment} --out {out}")
 
 
 def format_table(rows: list[tuple[TrialSpec, dict[str, Any], Any]]) -> str:
@@ -136,7 +150,7 @@ def format_table(rows: list[tuple[TrialSpec, dict[str, Any], Any]]) -> str:
     lines = ["| task | algo | setting | eval/score (mean ± std) | seeds |", "|---|---|---|---|---|"]
     for (task, algo, setting), scores in sorted(groups.items()):
         done = [s for s in scores if not math.isnan(s)]
-        cell = f"{np.mean(done):.1f} ± {np.std(done):.1f}" if done else "—"
+        cell = "{:.1f} ± {:.1f}".format(*mean_std(done)) if done else "—"
         lines.append(f"| {task} | {algo} | {setting or '-'} | {cell} | {len(done)}/{len(scores)} |")
     return "\n".join(lines)
 
@@ -206,6 +220,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--experiment", help="sweep and MLflow experiment name "
                                         "(default: SUITE-ABLATION-PROFILE)")
     p.add_argument("--storage", help="Ray Tune storage (default: runs/ray)")
+    p.add_argument("--report-dir", help="where the sweep's report goes (default: "
+                                        "STORAGE/../reports/EXPERIMENT)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted sweep")
     return p
 

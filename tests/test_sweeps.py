@@ -122,6 +122,12 @@ def test_small_ablation_sweep_logs_every_trial(local_ray, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "| button-press | preforl | sigma=0.01 |" in out and "2/2 |" in out
     client, kids = children(uri, "abl")
+    report = tmp_path / "reports" / "abl"  # built at the end of the sweep, logged to its parent
+    table = (report / "report.md").read_text()
+    assert "| Task | PREFORL [sigma=0.01] (ours) | PREFORL [sigma=0.05] (ours) |" in table
+    assert "| button-press | " in table and "(2) |" in table
+    parent = kids[0].data.tags["mlflow.parentRunId"]
+    assert "report/report.html" in {a.path for a in client.list_artifacts(parent, "report")}
     assert sorted(r.info.run_name for r in kids) == [
         f"metaworld-button-press-preforl-sigma={s}-seed{n}" for s in ("0.01", "0.05")
         for n in (0, 1)]

@@ -1,0 +1,107 @@
+"""Reads a sweep's runs back from MLflow: one ``RunResult`` per finished trial run.
+
+A trial run is a child run tagged ``suite``, ``task``, ``algo``, ``ablation`` (the schema of
+DESIGN.md); its score is the last logged ``eval/score`` (the highest step), its curve every
+``eval/score`` point. Runs that are still running, failed, or never evaluated are counted, not
+used, so a partial sweep gives partial tables.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+from mlflow import MlflowClient
+from mlflow.entities import Run, ViewType
+from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID
+
+from tracking.mlflow_logger import TrackingError
+
+SCORE = "eval/score"
+_TRIAL_TAGS = ("suite", "task", "algo", "ablation")
+
+
+@dataclass(frozen=True)
+class RunResult:
+    run_id: str
+    suite: str
+    task: str
+    algo: str
+    ablation: str
+    seed: int
+    params: dict[str, str]
+    swept: dict[str, str]  # the hyperparameters the sweep varied, with this run's values
+    score: float  # eval/score at the last evaluated step
+    curve: tuple[tuple[int, float], ...]  # (step, eval/score), steps increasing
+
+    def setting(self, without: str | None = None) -> str:
+        """The swept values as ``name=value, ...`` (minus ``without``): runs of one algorithm
+        with different settings are different columns, never pooled."""
+        return ", ".join(f"{k}={v}" for k, v in self.swept.items() if k != without)
+
+
+@dataclass
+class LoadedRuns:
+    results: list[RunResult]
+    parent_run_ids: list[str]  # the sweeps' parent runs, where the report is logged
+    skipped: Counter = field(default_factory=Counter)  # reason -> number of trial runs
+
+
+def load_runs(client: MlflowClient, experiments: list[str]) -> LoadedRuns:
+    """Every finished, evaluated trial run of the named experiments."""
+    ids = []
+    for name in experiments:
+        experiment = client.get_experiment_by_name(name)
+        if experiment is None:
+            known = sorted(e.name for e in client.search_experiments(view_type=ViewType.ALL))
+            raise TrackingError(
+                f"no experiment {name!r} at {client.tracking_uri}; experiments there: "
+                f"{', '.join(known) or 'none'} (pass one with --experiment)")
+        ids.append(experiment.experiment_id)
+    loaded = LoadedRuns(results=[], parent_run_ids=[])
+    for run in _search_all(client, ids):
+        tags = run.data.tags
+        if MLFLOW_PARENT_RUN_ID not in tags:
+            if "sweep" in tags:
+                loaded.parent_run_ids.append(run.info.run_id)
+            continue
+        if not all(key in tags for key in _TRIAL_TAGS):
+            loaded.skipped["not a trial run"] += 1
+        elif run.info.status != "FINISHED":
+            loaded.skipped[run.info.status.lower()] += 1
+        else:
+            curve = _score_curve(client, run.info.run_id)
+            if not curve:
+                loaded.skipped["no eval/score"] += 1
+                continue
+            loaded.results.append(RunResult(
+                run_id=run.info.run_id, suite=tags["suite"], task=tags["task"],
+                algo=tags["algo"], ablation=tags["ablation"], seed=int(tags.get("seed", -1)),
+                params=dict(run.data.params), swept=_swept(tags, run.data.params),
+                score=curve[-1][1], curve=curve))
+    return loaded
+
+
+def _swept(tags: dict[str, str], params: dict[str, str]) -> dict[str, str]:
+    names = [name for name in tags.get("swept", "").split(",") if name]
+    return {name: params.get(name, "?") for name in names}
+
+
+def _search_all(client: MlflowClient, experiment_ids: list[str]) -> list[Run]:
+    runs: list[Run] = []
+    token = None
+    while True:
+        page = client.search_runs(experiment_ids, max_results=1000, page_token=token)
+        runs.extend(page)
+        token = page.token
+        if not token:
+            return runs
+
+
+def _score_curve(client: MlflowClient, run_id: str) -> tuple[tuple[int, float], ...]:
+    """One point per step; a step logged twice (a resumed trial) keeps its latest value."""
+    latest: dict[int, tuple[int, float]] = {}
+    for metric in client.get_metric_history(run_id, SCORE):
+        if metric.step not in latest or metric.timestamp >= latest[metric.step][0]:
+            latest[metric.step] = (metric.timestamp, metric.value)
+    return tuple((step, value) for step, (_, value) in sorted(latest.items()))
