@@ -3,11 +3,18 @@
 Only the driver writes, so a sqlite store never sees concurrent writers and workers need no
 access to the tracking server. Runs are found again by tag after a driver restart
 (``--resume``), so each trial ends with exactly one child run.
+
+A tracking-server outage does not fail trials: every write goes through an ``Outbox`` that
+queues it while the server does not answer and sends it, in order, once the server is back.
+The sweep's end waits up to ``outage_timeout`` seconds for the queue to empty, then fails with
+a message (the trials' results are still in Ray's storage).
 """
 
 from __future__ import annotations
 
 import tempfile
+import time
+from functools import partial
 from typing import Any
 
 from ray import tune
@@ -21,22 +28,26 @@ from tracking.mlflow_logger import (
     git_commit,
     make_client,
 )
+from tracking.outbox import Outbox
 
 _INFO_KEYS = ("dataset_id", "node_id", "device", "gpu_ids")
 
 
 class MlflowSweepCallback(tune.Callback):
     def __init__(self, tracking_uri: str, experiment: str, sweep: str,
-                 sweep_params: dict[str, Any]) -> None:
+                 sweep_params: dict[str, Any], outage_timeout: float = 600.0) -> None:
         self.tracking_uri = tracking_uri
         self.experiment = experiment
         self.sweep = sweep
         self.sweep_params = sweep_params
+        self.outage_timeout = outage_timeout
         self._runs: dict[str, MlflowLogger] = {}
         self._parent: MlflowLogger | None = None
+        self._outbox = Outbox(tracking_uri)
 
     def __getstate__(self) -> dict[str, Any]:  # Tune pickles callbacks with the experiment
-        return {**self.__dict__, "_runs": {}, "_parent": None}
+        return {**self.__dict__, "_runs": {}, "_parent": None,
+                "_outbox": Outbox(self.tracking_uri)}
 
     @property
     def parent(self) -> MlflowLogger:
@@ -70,30 +81,43 @@ class MlflowSweepCallback(tune.Callback):
         self.parent  # noqa: B018  (fail before the first trial if tracking is unusable)
 
     def on_trial_result(self, iteration: int, trials: list, trial, result: dict, **info) -> None:
+        self._outbox.put(partial(self._log_result, trial, result, int(time.time() * 1000)))
+
+    def on_trial_complete(self, iteration: int, trials: list, trial, **info) -> None:
+        self._outbox.put(partial(self._log_completion, trial, trial.checkpoint))
+
+    def on_trial_error(self, iteration: int, trials: list, trial, **info) -> None:
+        self._outbox.put(partial(self._log_error, trial, _error_text(trial)))
+
+    def on_step_end(self, iteration: int, trials: list, **info: Any) -> None:
+        self._outbox.flush()  # retries writes queued during an outage
+
+    def on_experiment_end(self, trials: list, **info: Any) -> None:
+        self._outbox.put(lambda: self.parent.finish("FINISHED"))
+        self._outbox.drain(self.outage_timeout)
+
+    def _log_result(self, trial, result: dict, timestamp: int) -> None:
         run = self.child(trial)
         for point in result.get("history", []):
             point = dict(point)
             step = point.pop("step")
-            run.log_metrics(point, step)
+            run.log_metrics(point, step, timestamp)
         if "dataset_digest" in result:
             run.log_params({"dataset_id": result["dataset_id"]})
             run.log_dataset(result["dataset_id"], result["dataset_digest"], result["dataset_id"])
         run.set_tags({k: result[k] for k in _INFO_KEYS if k in result})
 
-    def on_trial_complete(self, iteration: int, trials: list, trial, **info) -> None:
+    def _log_completion(self, trial, checkpoint: tune.Checkpoint | None) -> None:
         run = self.child(trial)
-        if trial.checkpoint is not None:
+        if checkpoint is not None:
             with tempfile.TemporaryDirectory() as folder:
-                run.log_artifact(trial.checkpoint.to_directory(folder), "checkpoint")
+                run.log_artifact(checkpoint.to_directory(folder), "checkpoint")
         run.finish("FINISHED")
 
-    def on_trial_error(self, iteration: int, trials: list, trial, **info) -> None:
+    def _log_error(self, trial, error: str) -> None:
         run = self.child(trial)
-        run.set_tags({"error": _error_text(trial)})
+        run.set_tags({"error": error})
         run.finish("FAILED")
-
-    def on_experiment_end(self, trials: list, **info: Any) -> None:
-        self.parent.finish("FINISHED")
 
 
 def _error_text(trial) -> str:

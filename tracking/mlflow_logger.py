@@ -46,8 +46,10 @@ class MlflowLogger:
         for i in range(0, len(fresh), 100):
             self.client.log_batch(self.run_id, params=fresh[i : i + 100])
 
-    def log_metrics(self, metrics: dict[str, float], step: int) -> None:
-        now = int(time.time() * 1000)
+    def log_metrics(self, metrics: dict[str, float], step: int, timestamp: int | None = None) -> None:
+        """``timestamp`` (ms, default now) makes a retried write idempotent: MLflow stores a
+        metric with the same key, value, step and timestamp once."""
+        now = int(time.time() * 1000) if timestamp is None else timestamp
         entries = [Metric(k, float(v), now, int(step)) for k, v in metrics.items()]
         for i in range(0, len(entries), _BATCH):
             self.client.log_batch(self.run_id, metrics=entries[i : i + _BATCH])
