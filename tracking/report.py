@@ -110,7 +110,8 @@ def _markdown(report: Report, title: str, tracking_uri: str) -> str:
     parts = [f"# {title}", "", *_summary(report, tracking_uri), "", f"Cells: {LEGEND}.", ""]
     for table in report.tables:
         parts += [f"## Table {table.spec.number}: {table.spec.title}", "",
-                  f"{table.runs} runs; CSV: `{table.spec.name}.csv`.", "", table_markdown(table), ""]
+                  f"{table.runs} runs; CSV: `{table.spec.name}.csv`. {table.spec.note}".rstrip(), "",
+                  table_markdown(table), ""]
     if report.comparisons:
         parts += ["## PREFORL against the baselines (IQM, stratified bootstrap, P(improvement))", "",
                   _COMPARISON_NOTE, "", comparisons_markdown(report.comparisons), ""]
@@ -125,7 +126,8 @@ def _html(report: Report, title: str, tracking_uri: str) -> str:
             f'<p class="legend">Cells: {html.escape(LEGEND)}.</p>']
     for table in report.tables:
         body += [f"<h2>Table {table.spec.number}: {html.escape(table.spec.title)}</h2>",
-                 f'<p class="legend">{table.runs} runs</p>', table_html(table)]
+                 f'<p class="legend">{table.runs} runs. {html.escape(table.spec.note)}</p>',
+                 table_html(table)]
     if report.comparisons:
         body += ["<h2>PREFORL against the baselines</h2>",
                  f'<p class="legend">{html.escape(_COMPARISON_NOTE)}</p>',

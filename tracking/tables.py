@@ -33,11 +33,16 @@ class TableSpec:
     param: str | None = None  # ablation tables: one column per value of this hyperparameter
     shown_when: tuple[str, ...] = ()  # algorithms whose runs make the table appear (default: any)
     decimals: int = 1
+    note: str = ""  # how the paper's setting differs, shown under the title
 
     @property
     def name(self) -> str:
         return f"table{self.number}_{self.suite}" + (f"_{self.ablation}" if self.param else "")
 
+
+_IMAGES = ("The paper's numbers come from 84x84 RGB observations with a fine-tuned ResNet-50 "
+           "(`--set obs=image --set encoder=resnet50`); its 16th cell repeats the heading Soccer, "
+           "so door-open has no published value.")
 
 TABLES: tuple[TableSpec, ...] = (
     TableSpec(1, "Adroit: D4RL normalized score", "adroit", algos=("preforl", "bc", "cpl")),
@@ -45,7 +50,7 @@ TABLES: tuple[TableSpec, ...] = (
     TableSpec(3, "Maze2D: goals reached per episode", "maze2d", algos=("preforl", "cpl", "bc"),
               decimals=2),
     TableSpec(4, "MetaWorld: success rate (%), PREFORL against BC", "metaworld",
-              algos=("preforl", "bc")),
+              algos=("preforl", "bc"), note=_IMAGES),
     TableSpec(5, "Degraded-to-preferred ratio (Adroit, PREFORL)", "adroit", "ratio", param="ratio"),
     TableSpec(6, "Contrastive bias λ (Adroit, PREFORL)", "adroit", "lambda", param="lam"),
     TableSpec(7, "Segment length k, window 200 (Adroit, PREFORL)", "adroit", "k", param="k"),
