@@ -4,10 +4,16 @@ compares it with this machine's measured matmul peak.
     python benchmarks/train_step.py                      # MetaWorld and Adroit sizes, fp32+bf16
     python benchmarks/train_step.py --obs-dim 39 --act-dim 4 --hidden 1024,1024,1024 \
         --batch-size 64 --k 100 --precision bf16 --json  # one setting; JSON on the last line
+    python benchmarks/train_step.py --obs image --encoder conv --precision bf16 --json
+    python benchmarks/train_step.py --obs image --encoder resnet50 --batch-size 2 \
+        --warmup 1 --min-steps 3 --precision bf16      # Table 11 has batch 64: see README
 
 FLOPs are the step's necessary matmul work: forward 2·N·Σ(in·out) over the layers for the
 N = batch·k positive states (one pass serves every negative), backward twice that minus the
-input gradient of the first layer, which nothing needs.
+input gradient of the first layer, which nothing needs. With ``--obs image`` (84x84 uint8
+frames, the ``metaworld-image`` preset: Table 11's batch 64 and k 100) the encoder's
+convolutions count too: FLOPs are then those torch's FlopCounterMode sees in one step
+(convolutions and matmuls, forward and backward; autograd computes no gradient for the frames).
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -33,16 +40,21 @@ PRESETS = {  # the paper's sizes (Tables 10 and 11)
     "adroit": dict(obs_dim=39, act_dim=28, hidden=(1024, 1024, 1024), batch_size=20, k=64,
                    operators="action+state", trajectories=100, failures=100),
 }
+IMAGE_PRESET = "metaworld-image"  # Table 11: the metaworld sizes on 84x84 frames
+IMAGE_SIZE = 84
 
 
 def synthetic_dataset(obs_dim: int, act_dim: int, trajectories: int, failures: int,
-                      length: int = 200) -> TrajectoryDataset:
+                      length: int = 200, images: bool = False) -> TrajectoryDataset:
     rng = np.random.default_rng(0)
     episodes = []
     for i in range(trajectories + failures):
         obs = np.cumsum(rng.normal(0, 0.1, (length, obs_dim)), axis=0)
         actions = rng.uniform(-1, 1, (length, act_dim))
-        episodes.append(Episode(obs, actions, rng.random(length), success=i < trajectories))
+        frames = (rng.integers(0, 256, (length, IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
+                  if images else None)
+        episodes.append(Episode(obs, actions, rng.random(length), success=i < trajectories,
+                                images=frames))
     return TrajectoryDataset.from_episodes(episodes, -np.ones(act_dim), np.ones(act_dim), "bench")
 
 
@@ -68,11 +80,18 @@ def matmul_peak(dtype: torch.dtype, size: int = 2048, seconds: float = 2.0) -> f
     return best
 
 
-def time_steps(trainer: Trainer, warmup: int, seconds: float) -> float:
+def counted_flops(trainer: Trainer) -> float:
+    """Convolution and matmul FLOPs of one real step, forward and backward."""
+    with FlopCounterMode(display=False) as counter:
+        trainer.train_step()
+    return float(counter.get_total_flops())
+
+
+def time_steps(trainer: Trainer, warmup: int, seconds: float, min_steps: int = 5) -> float:
     for _ in range(warmup):
         trainer.train_step()
     count, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds or count < 5:
+    while time.perf_counter() - start < seconds or count < min_steps:
         trainer.train_step()
         count += 1
     return count / (time.perf_counter() - start)
@@ -80,19 +99,27 @@ def time_steps(trainer: Trainer, warmup: int, seconds: float) -> float:
 
 def bench(obs_dim: int, act_dim: int, hidden: tuple[int, ...], batch_size: int, k: int,
           precision: str, operators: str = "action", trajectories: int = 50, failures: int = 0,
-          seconds: float = 10.0, peaks: dict[str, float] | None = None) -> dict:
-    dataset = synthetic_dataset(obs_dim, act_dim, trajectories, failures)
+          seconds: float = 10.0, peaks: dict[str, float] | None = None, obs: str = "state",
+          encoder: str = "conv", warmup: int = 5, min_steps: int = 5) -> dict:
+    image = obs == "image"
+    dataset = synthetic_dataset(obs_dim, act_dim, trajectories, failures, images=image)
     config = TrainConfig(hidden=hidden, batch_size=batch_size, k=k, window=max(k, 200),
-                         precision=precision, operators=operators, eval_episodes=0)
+                         precision=precision, operators=operators, eval_episodes=0, obs=obs,
+                         encoder=encoder, pretrained=False)  # random weights: same speed
     trainer = Trainer(config, dataset, device="cpu")
-    steps_per_s = time_steps(trainer, warmup=5, seconds=seconds)
-    flops = step_flops(obs_dim, act_dim, hidden, batch_size * k)
+    if image:  # the counted step is also the first warm-up step
+        flops, warmup = counted_flops(trainer), max(warmup - 1, 0)
+    else:
+        flops = step_flops(obs_dim, act_dim, hidden, batch_size * k)
+    steps_per_s = time_steps(trainer, warmup=warmup, seconds=seconds, min_steps=min_steps)
     peaks = peaks or {}
     peak = peaks.get(precision) or matmul_peak(torch.bfloat16 if precision == "bf16"
                                                else torch.float32)
-    return {"obs_dim": obs_dim, "act_dim": act_dim, "hidden": list(hidden),
-            "batch_size": batch_size, "k": k, "precision": precision, "operators": operators,
-            "threads": torch.get_num_threads(), "steps_per_s": steps_per_s,
+    return {"obs": obs, "encoder": encoder if image else None, "obs_dim": obs_dim,
+            "act_dim": act_dim, "hidden": list(hidden), "batch_size": batch_size, "k": k,
+            "precision": precision, "operators": operators, "threads": torch.get_num_threads(),
+            "steps_per_s": steps_per_s,
+            "states_per_s": steps_per_s * batch_size * k,  # positive states or frames
             "flops_per_step": flops, "achieved_flops": flops * steps_per_s, "peak_flops": peak,
             "fraction_of_peak": flops * steps_per_s / peak}
 
@@ -108,25 +135,38 @@ def main() -> None:
     parser.add_argument("--operators", choices=("action", "state", "action+state"))
     parser.add_argument("--preset", choices=tuple(PRESETS), default="metaworld",
                         help="sizes not given on the command line come from this preset")
+    parser.add_argument("--obs", choices=("state", "image"), default="state",
+                        help=f"image: 84x84 frames through --encoder ({IMAGE_PRESET} sizes)")
+    parser.add_argument("--encoder", choices=("conv", "resnet50"), default="conv")
     parser.add_argument("--seconds", type=float, default=10.0, help="timed seconds per setting")
+    parser.add_argument("--warmup", type=int, default=5, help="untimed steps first")
+    parser.add_argument("--min-steps", type=int, default=5, help="timed steps at least")
     parser.add_argument("--json", action="store_true", help="one JSON object on the last line")
     args = parser.parse_args()
 
     given = {name: getattr(args, name) for name in
              ("obs_dim", "act_dim", "hidden", "batch_size", "k", "operators")
              if getattr(args, name) is not None}
-    single = bool(given) or args.precision is not None or args.json
+    single = bool(given) or args.precision is not None or args.json or args.obs == "image"
     peaks = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
     print(f"matmul peak ({torch.get_num_threads()} threads): fp32 {peaks['fp32'] / 1e9:.0f} "
           f"GFLOP/s, bf16 {peaks['bf16'] / 1e9:.0f} GFLOP/s")
-    settings = ([(args.preset, args.precision or "bf16")] if single else
-                [(p, prec) for p in PRESETS for prec in ("fp32", "bf16")])
+    precisions = (args.precision,) if args.precision else ("fp32", "bf16")
+    if args.obs == "image":
+        settings = [(IMAGE_PRESET, precision) for precision in precisions]
+    else:
+        settings = ([(args.preset, args.precision or "bf16")] if single else
+                    [(p, prec) for p in PRESETS for prec in ("fp32", "bf16")])
     results = []
     for preset, precision in settings:
-        sizes = {**PRESETS[preset], **given}
-        result = bench(precision=precision, seconds=args.seconds, peaks=peaks, **sizes)
+        sizes = {**PRESETS[preset.removesuffix("-image")], **given}
+        result = bench(precision=precision, seconds=args.seconds, peaks=peaks, obs=args.obs,
+                       encoder=args.encoder, warmup=args.warmup, min_steps=args.min_steps,
+                       **sizes)
         result["fp32_peak_flops"], result["bf16_peak_flops"] = peaks["fp32"], peaks["bf16"]
         results.append(result)
+        if args.obs == "image":
+            preset = f"{args.encoder} b{result['batch_size']} k{result['k']}"
         print(f"{preset:>9} {precision}: {result['steps_per_s']:7.2f} steps/s  "
               f"{result['flops_per_step'] / 1e9:6.1f} GFLOP/step  "
               f"{result['achieved_flops'] / 1e9:6.0f} GFLOP/s = "

@@ -49,7 +49,7 @@ def _collect(args: argparse.Namespace) -> int:
     if suite.collect is None:
         raise PreforlError(f"suite {suite.name} uses published datasets; nothing to collect")
     sizes = {} if args.episodes is None else {"episodes": args.episodes}
-    dataset_id = suite.collect(args.task, seed=args.seed, **sizes)
+    dataset_id = suite.for_obs(args.obs).collect(args.task, seed=args.seed, **sizes)
     print(dataset_id)
     return 0
 
@@ -95,6 +95,9 @@ def _parser() -> argparse.ArgumentParser:
     collect.add_argument("--episodes", type=int,
                          help="episodes (metaworld, default 50) or goals (maze2d, default 1000)")
     collect.add_argument("--seed", type=int, default=0, help="first demonstration seed")
+    collect.add_argument("--obs", default="state", choices=("state", "image"),
+                         help="image: also render 84x84 RGB frames (metaworld; ~10 frames/s "
+                              "on a CPU)")
     collect.set_defaults(command=_collect)
 
     evaluate = commands.add_parser("evaluate", help="evaluate a finished run's checkpoint")

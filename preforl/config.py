@@ -18,6 +18,8 @@ ALGOS = ("preforl", "bc", "cpl")
 OPERATORS = ("action", "state", "action+state")
 POLICIES = ("fixed_var", "gaussian")
 PRECISIONS = ("fp32", "bf16")
+OBSERVATIONS = ("state", "image")
+ENCODERS = ("conv", "resnet50")
 
 
 def _doc(text: str, default: Any) -> Any:
@@ -42,6 +44,11 @@ class TrainConfig:
     operators: str = _doc("degradation operators: action | state | action+state", "action")
     policy: str = _doc("fixed_var (log π = -|μ(s) - a|², CPL's form) | gaussian (learned std)",
                        "fixed_var")
+    obs: str = _doc("what the policy sees: state (the env's vector) | image (84x84 RGB renders)",
+                    "state")
+    encoder: str = _doc("obs=image: conv (small CNN, the CPU default) | resnet50 (Table 11)", "conv")
+    pretrained: bool = _doc("encoder=resnet50: start from the ImageNet weights (false = random "
+                            "init, an explicit opt-in)", True)
     bc_coeff: float = _doc("weight of an added BC term (CPL's cpl_bc variant; 0 = off)", 0.0)
     n_neighbors: int = _doc("neighbours searched by the state degrader", 10)
     nprobe: int = _doc("IVF lists probed by the state degrader", 10)
@@ -74,6 +81,12 @@ class TrainConfig:
              f"operators must be one of {', '.join(OPERATORS)}, got {self.operators!r}"),
             (self.policy in POLICIES,
              f"policy must be one of {', '.join(POLICIES)}, got {self.policy!r}"),
+            (self.obs in OBSERVATIONS,
+             f"obs must be one of {', '.join(OBSERVATIONS)}, got {self.obs!r}"),
+            (self.encoder in ENCODERS,
+             f"encoder must be one of {', '.join(ENCODERS)}, got {self.encoder!r}"),
+            (isinstance(self.pretrained, bool),
+             f"pretrained must be true or false, got {self.pretrained!r}"),
             (self.bc_coeff >= 0, f"bc_coeff must be >= 0, got {self.bc_coeff}"),
             (self.n_neighbors >= 1, f"n_neighbors must be >= 1, got {self.n_neighbors}"),
             (self.nprobe >= 1, f"nprobe must be >= 1, got {self.nprobe}"),
@@ -135,7 +148,10 @@ def parse_value(name: str, value: Any) -> Any:
         if name == "ratio":
             return math.inf if value.strip().lower() in ("inf", "infinity") else float(value)
         if isinstance(default, bool):
-            return value.lower() in ("1", "true", "yes")
+            flag = value.strip().lower()
+            if flag not in ("1", "true", "yes", "0", "false", "no"):
+                raise ValueError(value)
+            return flag in ("1", "true", "yes")
         if isinstance(default, int):
             return int(value)
         if isinstance(default, float):

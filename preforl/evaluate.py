@@ -16,7 +16,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from preforl.policy import MLPPolicy
+from preforl.policy import MLPPolicy, as_observations
 
 
 @dataclass(frozen=True)
@@ -118,8 +118,7 @@ def _run_episodes(job: EvalJob) -> list[EpisodeRecord]:
             slots[i], observations[i] = _start(env, pending.pop(0))
         while any(slot is not None for slot in slots):
             active = [i for i, slot in enumerate(slots) if slot is not None]
-            batch = torch.as_tensor(np.stack([observations[i] for i in active]),
-                                    dtype=torch.float32)
+            batch = as_observations(np.stack([observations[i] for i in active]))
             with torch.no_grad():
                 actions = policy.act(batch).numpy()
             for i, action in zip(active, actions, strict=True):

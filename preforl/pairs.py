@@ -6,6 +6,10 @@ lower score, falling back to ↓a where there is none). Degraded copies keep the
 states, so they only carry new actions. With a finite ``ratio`` R, R degraded copies of D+ are
 made once per operator and each batch picks one per segment; with ``ratio=inf`` the noise is
 fresh every batch. CPL: the negatives are segments of D- trajectories, with their own states.
+
+With ``obs=image`` the batch's states are the dataset's uint8 frames; the state degrader still
+searches neighbours on the low-dimensional state vectors the dataset keeps beside them (the
+paper allows feature-space distances for images; Table 11 uses ↓a only).
 """
 
 from __future__ import annotations
@@ -24,11 +28,11 @@ from preforl.segments import sample_segments
 
 @dataclass(frozen=True)
 class PairBatch:
-    states: torch.Tensor  # (B, k, obs_dim) preferred segments' states
+    states: torch.Tensor  # (B, k, obs_dim) preferred segments' states, or (B, k, H, W, 3) frames
     actions: torch.Tensor  # (B, k, act_dim)
     mask: torch.Tensor  # (B, k) True = real step
     neg_actions: torch.Tensor  # (B, M, k, act_dim)
-    neg_states: torch.Tensor | None = None  # (B, k, obs_dim), CPL only: negatives' own states
+    neg_states: torch.Tensor | None = None  # like states, CPL only: negatives' own states
     neg_mask: torch.Tensor | None = None  # (B, k), CPL only
 
 
@@ -44,7 +48,14 @@ class PairSampler:
         self.device = device
         self.starts, self.lengths = dataset.starts, dataset.lengths
         self.positive, self.negative = dataset.positive, dataset.negative
-        self.observations = dataset.observations.to(device)
+        if config.obs == "image" and dataset.images is None:
+            raise DatasetError(
+                f"obs=image needs a dataset of rendered frames, but {dataset.dataset_id!r} holds "
+                f"state vectors only; collect the image dataset (e.g. python -m preforl collect "
+                f"--suite metaworld --task TASK --obs image) or use obs=state"
+            )
+        frames = dataset.images if config.obs == "image" else None
+        self.observations = (dataset.observations if frames is None else frames).to(device)
         self.actions = dataset.actions.to(device)
         self.low = dataset.action_low.to(device)
         self.high = dataset.action_high.to(device)

@@ -9,6 +9,11 @@ With λ < 1 the PREFORL loss is not invariant to the log-prob normaliser, so thi
 what the method learns (see DESIGN.md). The mean is tanh-bounded to the action range. One
 forward pass gives (μ, log σ) for a batch of states; ``log_prob`` then scores any number of
 candidate actions per state, so every degraded copy of a segment reuses the positive's pass.
+
+With an ``encoder`` (``preforl.encoders``: ``conv`` | ``resnet50``) the policy sees only uint8
+RGB frames (..., H, W, 3) and the MLP runs on their features; ``obs_dim`` is then unused (0).
+The encoder is part of the one pass, so each positive frame is encoded once per step however
+many degraded copies share it.
 """
 
 from __future__ import annotations
@@ -16,8 +21,11 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from torch import nn
+
+from preforl.encoders import build_encoder
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 FIXED_VAR_STD = math.sqrt(0.5)  # the std implied by log π = -‖μ - a‖²
@@ -33,16 +41,20 @@ class MLPPolicy(nn.Module):
         kind: str,
         action_low: torch.Tensor,
         action_high: torch.Tensor,
+        encoder: str | None = None,
+        image_size: int = 84,
     ) -> None:
         super().__init__()
         self.init_args = {"obs_dim": obs_dim, "act_dim": act_dim, "hidden": tuple(hidden),
-                          "kind": kind, "action_low": action_low, "action_high": action_high}
+                          "kind": kind, "action_low": action_low, "action_high": action_high,
+                          "encoder": encoder, "image_size": image_size}
         if kind not in ("fixed_var", "gaussian"):
             raise ValueError(f"policy kind must be fixed_var or gaussian, got {kind!r}")
         self.kind = kind
         self.act_dim = act_dim
+        self.encoder = None if encoder is None else build_encoder(encoder, image_size)
         layers: list[nn.Module] = []
-        width = obs_dim
+        width = obs_dim if self.encoder is None else self.encoder.out_dim
         for size in hidden:
             layers += [nn.Linear(width, size), nn.ReLU()]
             width = size
@@ -55,7 +67,10 @@ class MLPPolicy(nn.Module):
         self.register_buffer("action_half_range", (high - low) / 2)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Returns (mean, log_std) in fp32; log_std is None for ``fixed_var``."""
+        """Returns (mean, log_std) in fp32; log_std is None for ``fixed_var``. ``obs`` is
+        (..., obs_dim) float, or (..., H, W, 3) uint8 frames with an encoder."""
+        if self.encoder is not None:
+            obs = self.encoder(obs)
         out = self.net(obs).float()
         raw_mean = out[..., : self.act_dim]
         mean = self.action_center + self.action_half_range * torch.tanh(raw_mean)
@@ -67,6 +82,13 @@ class MLPPolicy(nn.Module):
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         """The deterministic action used in evaluation: the mean."""
         return self.forward(obs)[0]
+
+
+def as_observations(batch: np.ndarray) -> torch.Tensor:
+    """An env observation batch as the policy's input: uint8 frames stay uint8 (the encoder
+    normalises them), anything else becomes float32."""
+    tensor = torch.as_tensor(batch)
+    return tensor if tensor.dtype == torch.uint8 else tensor.float()
 
 
 def log_prob(mean: torch.Tensor, log_std: torch.Tensor | None, actions: torch.Tensor) -> torch.Tensor:

@@ -45,9 +45,11 @@ def prepare_output_dir(out: str | Path) -> Path:
 
 
 def load_dataset(suite: Suite, task: str, *, collect_missing: bool = True,
-                 algo: str | None = None) -> TrajectoryDataset:
+                 algo: str | None = None, obs: str = "state") -> TrajectoryDataset:
     """The task's dataset; a generated suite's dataset is generated (and cached) if missing.
-    ``algo="cpl"`` gets the suite's ``cpl_dataset`` where it has one (e.g. relabelled failures)."""
+    ``algo="cpl"`` gets the suite's ``cpl_dataset`` where it has one (e.g. relabelled failures);
+    ``obs="image"`` the suite's image dataset."""
+    suite = suite.for_obs(obs)
     if suite.collect is not None and collect_missing:
         suite.collect(task)  # returns at once when the dataset is cached
     if algo == "cpl" and suite.cpl_dataset is not None:
@@ -58,6 +60,7 @@ def load_dataset(suite: Suite, task: str, *, collect_missing: bool = True,
 def evaluator(suite: Suite, task: str, config: TrainConfig, executor: Executor | None = None,
               jobs: int = 1):
     """``policy -> eval metrics`` for the trainer: the suite's score on fixed episode seeds."""
+    suite = suite.for_obs(config.obs)
     seeds = suite.eval_seeds(task, config.seed, config.eval_episodes)
     make_env = suite.env_factory(task)
 
@@ -94,7 +97,7 @@ def train_run(
     checkpoint = out / CHECKPOINT
     resume_step: int | None = None
     started = time.perf_counter()
-    dataset = dataset or load_dataset(suite, task, algo=config.algo)
+    dataset = dataset or load_dataset(suite, task, algo=config.algo, obs=config.obs)
     trainer = Trainer(config, dataset, device=device)
     if checkpoint.exists():
         try:

@@ -1,13 +1,19 @@
 """Benchmark registry: each suite's tasks, data, evaluation env, headline score and the paper's
 hyperparameters, as data.
 
-Profiles: ``paper`` is the paper's table for the suite (Table 11 for MetaWorld, with state
-observations); ``quick`` is a CPU-sized variant for laptops and CI, named as such because it
-differs from the paper (smaller network, fewer steps and evaluation episodes).
+Profiles: ``paper`` is the paper's table for the suite (Table 11 for MetaWorld); ``quick`` is a
+CPU-sized variant for laptops and CI, named as such because it differs from the paper (smaller
+network, fewer steps and evaluation episodes).
+
+Observations: every suite observes states. MetaWorld also has the paper's image setting
+(Table 4): ``--set obs=image`` selects its ``image`` variant, a suite of the same name whose
+dataset, evaluation env and profiles are the image ones (paper: Table 11 with the ResNet-50
+encoder; quick: the small conv encoder).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -39,6 +45,17 @@ class Suite:
     collect: Callable[..., str] | None = None  # generates the dataset (generated suites only)
     # algo=cpl's dataset where it differs from load_dataset's (maze2d: relabelled failures, D-)
     cpl_dataset: Callable[[str], TrajectoryDataset] | None = None
+    image: Suite | None = None  # the same suite on rendered images (obs=image), if it has one
+
+    def for_obs(self, obs: str) -> Suite:
+        """This suite for ``obs`` (``state`` | ``image``)."""
+        if obs != "image":
+            return self
+        if self.image is None:
+            with_images = ", ".join(name for name, suite in SUITES.items() if suite.image)
+            raise SuiteError(f"suite {self.name} has state observations only; obs=image is "
+                             f"available for: {with_images}")
+        return self.image
 
     def check_task(self, task: str) -> None:
         if task not in self.tasks:
@@ -47,10 +64,12 @@ class Suite:
             )
 
     def config(self, profile: str, **values: Any) -> TrainConfig:
-        """The profile's hyperparameters with ``values`` (typed or strings) on top."""
-        if profile not in self.profiles:
+        """The profile's hyperparameters with ``values`` (typed or strings) on top; with
+        ``obs=image`` the image variant's profile."""
+        suite = self.for_obs(str(values.get("obs", "state")).strip())
+        if profile not in suite.profiles:
             raise SuiteError(f"unknown profile {profile!r}; valid profiles: {', '.join(PROFILES)}")
-        return TrainConfig.from_values({**self.profiles[profile], **values})
+        return TrainConfig.from_values({**suite.profiles[profile], **values})
 
 
 def success_score(records: Sequence[EpisodeRecord]) -> dict[str, float]:
@@ -73,7 +92,7 @@ def goals_score(records: Sequence[EpisodeRecord]) -> dict[str, float]:
             "return_mean": mean, "episodes": float(len(records))}
 
 
-_METAWORLD_PAPER = {  # Table 11 (state observations instead of images)
+_METAWORLD_PAPER = {  # Table 11 on state observations (the paper's images: _METAWORLD_IMAGE_PAPER)
     "gamma": 1.0, "alpha": 0.1, "lam": 0.5, "k": 100, "window": 200, "batch_size": 64,
     "steps": 15000, "lr": 3e-4, "operators": "action", "sigma": 0.01,
     "hidden": (1024, 1024, 1024), "eval_episodes": 50, "eval_every": 5000,
@@ -82,6 +101,15 @@ _METAWORLD_QUICK = {  # CPU-sized: the paper's loss settings on a smaller net an
     **_METAWORLD_PAPER,
     "hidden": (256, 256, 256), "steps": 3000, "eval_episodes": 20, "eval_every": 1000,
     "precision": "bf16",
+}
+# Table 11 as in the paper: 84x84 RGB, pre-trained ResNet-50 fine-tuned (appendix H.2), the
+# MLP (1024, 1024, 1024) on its 2048 features; eval_every as for states (not in the table).
+_METAWORLD_IMAGE_PAPER = {**_METAWORLD_PAPER, "obs": "image", "encoder": "resnet50"}
+# CPU-sized, not the paper: the small conv encoder, a smaller batch and budget, and 10
+# evaluation episodes (rendering runs at ~10 frames/s on a CPU: up to 500 frames an episode).
+_METAWORLD_IMAGE_QUICK = {
+    **_METAWORLD_QUICK, "obs": "image", "encoder": "conv", "batch_size": 16, "steps": 2000,
+    "eval_episodes": 10, "eval_every": 1000,
 }
 _MAZE2D_PAPER = {  # Table 12
     "gamma": 1.0, "alpha": 0.1, "lam": 0.5, "k": 100, "window": 200, "batch_size": 64,
@@ -123,19 +151,27 @@ _ANTMAZE_PAPER = {**_SPARSE_MUJOCO_PAPER, "eval_episodes": 100}
 _ANTMAZE_QUICK = {**_SPARSE_MUJOCO_QUICK}
 
 
+_METAWORLD_STATE = Suite(
+    name="metaworld",
+    tasks=metaworld.TASKS,
+    headline="success % (success at any step)",
+    profiles={"paper": _METAWORLD_PAPER, "quick": _METAWORLD_QUICK},
+    load_dataset=lambda task: metaworld.load(task),
+    env_factory=lambda task: functools.partial(metaworld.make_env, task),
+    eval_seeds=lambda task, seed, n: metaworld.eval_seeds(n, seed),
+    score=lambda task, records: success_score(records),
+    stop_on_success=True,
+    collect=metaworld.collect,
+)
+
 SUITES: dict[str, Suite] = {
-    "metaworld": Suite(
-        name="metaworld",
-        tasks=metaworld.TASKS,
-        headline="success % (success at any step)",
-        profiles={"paper": _METAWORLD_PAPER, "quick": _METAWORLD_QUICK},
-        load_dataset=lambda task: metaworld.load(task),
-        env_factory=lambda task: functools.partial(metaworld.make_env, task),
-        eval_seeds=lambda task, seed, n: metaworld.eval_seeds(n, seed),
-        score=lambda task, records: success_score(records),
-        stop_on_success=True,
-        collect=metaworld.collect,
-    ),
+    "metaworld": dataclasses.replace(_METAWORLD_STATE, image=dataclasses.replace(
+        _METAWORLD_STATE,
+        profiles={"paper": _METAWORLD_IMAGE_PAPER, "quick": _METAWORLD_IMAGE_QUICK},
+        load_dataset=lambda task: metaworld.load(task, obs="image"),
+        env_factory=lambda task: functools.partial(metaworld.make_env, task, obs="image"),
+        collect=functools.partial(metaworld.collect, obs="image"),
+    )),
     "maze2d": Suite(
         name="maze2d",
         tasks=maze2d.TASKS,

@@ -26,6 +26,7 @@ from preforl.logger import Logger, NullLogger
 from preforl.loss import pair_logits
 from preforl.pairs import PairBatch, PairSampler
 from preforl.policy import MLPPolicy, log_prob, policy_std
+from preforl.resnet import load_imagenet_weights
 from preforl.seeding import rng_state, seed_everything, set_rng_state
 
 Evaluate = Callable[[MLPPolicy], dict[str, float]]
@@ -53,14 +54,21 @@ class Trainer:
         self.logger = logger or NullLogger()
         self.device = resolve_device(device)
         seed_everything(config.seed)
-        self.policy = MLPPolicy(
-            dataset.obs_dim, dataset.act_dim, config.hidden, kind=config.policy,
-            action_low=dataset.action_low, action_high=dataset.action_high,
-        ).to(self.device)
-        # fused: one kernel for the whole update (on CPU too), instead of ~10 passes per tensor
-        self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=config.lr, fused=True)
+        # First: it checks that the data suits the config (e.g. frames for obs=image).
         self.sampler = PairSampler(dataset, config, device=self.device,
                                    setup_seed=config.seed + 1_000_003)
+        image = config.obs == "image"
+        self.policy = MLPPolicy(
+            0 if image else dataset.obs_dim, dataset.act_dim, config.hidden, kind=config.policy,
+            action_low=dataset.action_low, action_high=dataset.action_high,
+            encoder=config.encoder if image else None,
+            image_size=dataset.images.shape[1] if image else 84,
+        )
+        if image and config.encoder == "resnet50" and config.pretrained:
+            load_imagenet_weights(self.policy.encoder.trunk)
+        self.policy.to(self.device)
+        # fused: one kernel for the whole update (on CPU too), instead of ~10 passes per tensor
+        self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=config.lr, fused=True)
         self.generator = torch.Generator().manual_seed(config.seed)
         self.noise = torch.Generator(device=self.device).manual_seed(config.seed + 1)
         self.step = 0

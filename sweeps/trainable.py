@@ -58,7 +58,7 @@ def train_trial(trial: dict[str, Any]) -> None:
     torch.set_num_threads(max(1, int(trial["cpus"]) + eval_workers))
     suite = get_suite(spec.suite)
     config = spec.config(suite)
-    dataset = load_dataset(suite, spec.task, algo=config.algo)  # on the node that trains
+    dataset = load_dataset(suite, spec.task, algo=config.algo, obs=config.obs)  # on the training node
     trainer = Trainer(config, dataset, logger=HistoryLogger())
     checkpoint = tune.get_checkpoint()
     if checkpoint:

@@ -35,16 +35,16 @@ def toy_dataset():
     return make_toy_dataset()
 
 
-def assert_matches_one_env_loop(make_env, obs_dim, act_dim, seeds, **options):
-    """Vectorised evaluation of a small random policy against one env per episode; returns the
-    vectorised records. Batched and single-row float32 matmuls round differently, so returns
-    agree closely rather than exactly."""
+def assert_matches_one_env_loop(make_env, obs_dim, act_dim, seeds, encoder=None, **options):
+    """Vectorised evaluation of a small random policy (on images with ``encoder``) against one
+    env per episode; returns the vectorised records. Batched and single-row float32 matmuls
+    round differently, so returns agree closely rather than exactly."""
     import torch
 
     from preforl.evaluate import EvalJob, PolicySnapshot, evaluate_policy, run_episodes
     from preforl.policy import MLPPolicy
 
-    policy = MLPPolicy(obs_dim, act_dim, (16,), kind="fixed_var",
+    policy = MLPPolicy(obs_dim, act_dim, (16,), kind="fixed_var", encoder=encoder,
                        action_low=-torch.ones(act_dim), action_high=torch.ones(act_dim))
     stop = options.pop("stop_on_success", False)
     vectorised = evaluate_policy(policy, make_env, seeds, stop_on_success=stop, **options)

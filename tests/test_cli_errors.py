@@ -40,6 +40,9 @@ def test_unknown_task_lists_valid_ones(capsys):
     ("k=0", "k must be >= 1"), ("window=50", "window must be >= k"),
     ("batch_size=0", "batch_size must be >= 1"), ("ratio=2.5", "ratio must be"),
     ("policy=laplace", "policy must be one of"), ("k=abc", "not a valid int"),
+    ("obs=rgb", "obs must be one of state, image, got 'rgb'"),
+    ("encoder=vit", "encoder must be one of conv, resnet50, got 'vit'"),
+    ("pretrained=maybe", "pretrained='maybe' is not a valid bool"),
 ])
 def test_bad_hyperparameters(capsys, assignment, fragment):
     fails([*TRAIN, "--set", assignment], capsys, fragment)

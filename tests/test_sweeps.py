@@ -178,7 +178,10 @@ def test_crashed_trial_is_retried_from_its_checkpoint(local_ray, tmp_path):
     results = [json.loads(line) for line in
                (storage / "crash" / "metaworld-button-press-bc-seed0" / "result.json")
                .read_text().splitlines()]
-    assert [r["step"] for r in results] == [10, 20]  # the retry went on from step 10
+    # the retry's first report (iterations_since_restore 1) is step 20: it went on from step 10
+    # (Ray may not keep the crashed attempt's row in result.json, so only the last is checked)
+    assert [r["step"] for r in results] in ([10, 20], [20])
+    assert (results[-1]["step"], results[-1]["iterations_since_restore"]) == (20, 1)
     _, kids = children(uri, "crash")
     assert len(kids) == 1 and kids[0].info.status == "FINISHED"
 

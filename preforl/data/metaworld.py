@@ -28,9 +28,16 @@ are kept with success=False (they form D-). The trainer masks segments of trajec
 than k. The policy gets a copy of each observation: some scripted policies edit it in place
 (door-open shifts the handle x by -0.05), which would corrupt the recorded states.
 
+Images (``obs="image"``, the paper's Table 4 setting). The same demos (same seeds, same scripted
+actions, which see the state) are rendered offscreen at 84x84 from the ``corner2`` camera after
+reset and after every step (``preforl.data.rendering``). Such a dataset stores Dict observations
+``{"image": uint8 (T+1, 84, 84, 3), "state": float64 (T+1, 39)}``: the image is what an image
+policy sees; the state is kept for the state degrader's neighbour search and for inspection.
+``make_env(task, obs="image")`` gives the evaluation env, whose observation is the same frame.
+
 Dataset ids encode every setting that changes the data:
-``metaworld/<task>/scripted-n<episodes>-s<seed>-h<hold_steps>-v0``. ``collect`` caches: an id
-already on disk is returned without rollouts.
+``metaworld/<task>/scripted-n<episodes>-s<seed>-h<hold_steps>-v0``, with ``-img84`` before
+``-v0`` for images. ``collect`` caches: an id already on disk is returned without rollouts.
 """
 
 from __future__ import annotations
@@ -53,6 +60,7 @@ from preforl.data.minari_store import (
     success_from_infos,
     write_dataset,
 )
+from preforl.data.rendering import IMAGE_SIZE, RenderedObservation, enable_egl, frame
 from preforl.data.seeds import EVAL_SEED_BASE, seed_block
 from preforl.data.seeds import SEED_BLOCK as SEED_BLOCK  # re-exported: the shared seed ranges
 from preforl.data.seeds import eval_seeds as eval_seeds
@@ -62,6 +70,9 @@ ENV_ID = "preforl/MetaWorld-v0"
 MAX_EPISODE_STEPS = 500
 HOLD_STEPS = 25
 DEMO_SEED_BASE = 0
+CAMERA = "corner2"
+RENDER_KWARGS = {"render_mode": "rgb_array", "camera_name": CAMERA, "width": IMAGE_SIZE,
+                 "height": IMAGE_SIZE}
 TASKS: tuple[str, ...] = (
     "hammer", "peg-insert-side", "peg-unplug-side", "soccer", "window-open", "sweep",
     "disassemble", "box-close", "lever-pull", "drawer-open", "push-wall", "button-press",
@@ -118,9 +129,17 @@ if ENV_ID not in gym.registry:
                  max_episode_steps=MAX_EPISODE_STEPS)
 
 
-def make_env(task: str, render_mode: str | None = None, **kwargs: Any) -> gym.Env:
-    """A seeded MetaWorld env for ``task`` (see the module docstring)."""
+def make_env(task: str, render_mode: str | None = None, obs: str = "state",
+             **kwargs: Any) -> gym.Env:
+    """A seeded MetaWorld env for ``task`` (see the module docstring); ``obs="image"``
+    observes 84x84 uint8 frames instead of the state. Close envs that render."""
     env_name(task)
+    if obs == "image":
+        return RenderedObservation(make_env(task, **RENDER_KWARGS, **kwargs))
+    if obs != "state":
+        raise DatasetError(f"MetaWorld observations are state or image, got {obs!r}")
+    if render_mode is not None:
+        enable_egl()
     return gym.make(ENV_ID, task=task, render_mode=render_mode, **kwargs)
 
 
@@ -130,11 +149,13 @@ def demo_seeds(n: int, base_seed: int = 0) -> list[int]:
 
 
 def scripted_episode(
-    env: gym.Env, policy: Any, seed: int, hold_steps: int = HOLD_STEPS
+    env: gym.Env, policy: Any, seed: int, hold_steps: int = HOLD_STEPS, render: bool = False
 ) -> EpisodeRecord:
-    """One scripted demo: until first success + ``hold_steps`` steps, at most the time limit."""
+    """One scripted demo: until first success + ``hold_steps`` steps, at most the time limit.
+    ``render``: also record each state's frame (observations ``{"image", "state"}``)."""
     obs, _ = env.reset(seed=seed)
     observations, actions, rewards, terms, truncs = [obs], [], [], [], []
+    frames = [frame(env)] if render else []
     infos: dict[str, list] = {}
     stop_at = None
     low, high = env.action_space.low, env.action_space.high
@@ -143,6 +164,8 @@ def scripted_episode(
         action = np.clip(policy.get_action(obs.copy()), low, high).astype(np.float32)
         obs, reward, terminated, truncated, info = env.step(action)
         observations.append(obs)
+        if render:
+            frames.append(frame(env))
         actions.append(action)
         rewards.append(float(reward))
         for key, value in info.items():
@@ -156,22 +179,28 @@ def scripted_episode(
             break
     info_arrays = {k: np.asarray(v, dtype=bool if k == "success" else None)
                    for k, v in infos.items()}
-    return EpisodeRecord(np.asarray(observations), np.asarray(actions), np.asarray(rewards),
+    states = np.asarray(observations)
+    recorded: Any = {"image": np.stack(frames), "state": states} if render else states
+    return EpisodeRecord(recorded, np.asarray(actions), np.asarray(rewards),
                          np.asarray(terms), np.asarray(truncs), info_arrays, seed)
 
 
-def dataset_id(task: str, episodes: int = 50, seed: int = 0, hold_steps: int = HOLD_STEPS) -> str:
+def dataset_id(task: str, episodes: int = 50, seed: int = 0, hold_steps: int = HOLD_STEPS,
+               obs: str = "state") -> str:
     env_name(task)
-    return f"metaworld/{task}/scripted-n{episodes}-s{seed}-h{hold_steps}-v0"
+    images = f"-img{IMAGE_SIZE}" if obs == "image" else ""
+    return f"metaworld/{task}/scripted-n{episodes}-s{seed}-h{hold_steps}{images}-v0"
 
 
 def collect_hint(task: str, episodes: int = 50, seed: int = 0,
-                 hold_steps: int = HOLD_STEPS) -> str:
-    """The command that creates ``dataset_id(task, episodes, seed, hold_steps)``."""
+                 hold_steps: int = HOLD_STEPS, obs: str = "state") -> str:
+    """The command that creates ``dataset_id(task, episodes, seed, hold_steps, obs)``."""
     hint = f"python -m preforl collect --suite metaworld --task {task} --episodes {episodes}"
+    if obs != "state":
+        hint += f" --obs {obs}"
     if seed != 0 or hold_steps != HOLD_STEPS:
         hint += (f" (or in Python: preforl.data.metaworld.collect({task!r}, {episodes}, "
-                 f"seed={seed}, hold_steps={hold_steps}))")
+                 f"seed={seed}, hold_steps={hold_steps}, obs={obs!r}))")
     return hint
 
 
@@ -182,16 +211,24 @@ def collect(
     seed: int = 0,
     hold_steps: int = HOLD_STEPS,
     progress: bool = True,
+    obs: str = "state",
 ) -> str:
-    """Collects scripted demos as a Minari dataset (cached) and returns its id."""
+    """Collects scripted demos as a Minari dataset (cached) and returns its id; ``obs="image"``
+    also records 84x84 frames (about 10 frames/s on a CPU: minutes for 50 demos)."""
     name = env_name(task)
     if episodes < 1 or hold_steps < 0:
         raise ValueError(f"need episodes >= 1 and hold_steps >= 0, got {episodes}, {hold_steps}")
-    did = dataset_id(task, episodes, seed, hold_steps)
+    did = dataset_id(task, episodes, seed, hold_steps, obs)
     if dataset_exists(did):
         return did
     seeds = demo_seeds(episodes, seed)
-    env = make_env(task)
+    render = obs == "image"
+    env_kwargs = {"task": task, **(RENDER_KWARGS if render else {})}
+    env = make_env(**env_kwargs)
+    observation_space = env.observation_space
+    if render:
+        image_space = gym.spaces.Box(0, 255, (IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8)
+        observation_space = gym.spaces.Dict({"image": image_space, "state": observation_space})
     policy = ENV_POLICY_MAP[name]()
     records, n_success = [], 0
     try:
@@ -199,20 +236,22 @@ def collect(
             warnings.filterwarnings("ignore", message="Constant.*too high")
             bar = tqdm(seeds, desc=f"collect {task}", unit="ep", disable=not progress)
             for s in bar:
-                records.append(scripted_episode(env, policy, s, hold_steps))
+                records.append(scripted_episode(env, policy, s, hold_steps, render))
                 n_success += bool(records[-1].infos["success"].any())
                 bar.set_postfix(success=n_success)
+        images = (f" Observations: {IMAGE_SIZE}x{IMAGE_SIZE} uint8 RGB frames (H, W, 3) of "
+                  f"camera {CAMERA} ('image') and the state vector ('state')." if render else "")
         write_dataset(
-            did, records, env_id=ENV_ID, env_kwargs={"task": task},
-            observation_space=env.observation_space, action_space=env.action_space,
+            did, records, env_id=ENV_ID, env_kwargs=env_kwargs,
+            observation_space=observation_space, action_space=env.action_space,
             description=(f"MetaWorld {name} demonstrations of metaworld's scripted policy, "
                          f"{episodes} episodes from reset seeds {seeds[0]}..{seeds[-1]}, recorded "
                          f"to first success + {hold_steps} steps (max {MAX_EPISODE_STEPS}); "
-                         f"failed demos kept. Success = any infos['success']."),
+                         f"failed demos kept. Success = any infos['success'].{images}"),
             algorithm_name=f"metaworld.policies.ENV_POLICY_MAP[{name!r}]",
             requirements=[f"metaworld=={importlib.metadata.version('metaworld')}",
                           f"mujoco=={importlib.metadata.version('mujoco')}"],
-            extra_metadata={"task": task, "hold_steps": hold_steps, "seed": seed,
+            extra_metadata={"task": task, "hold_steps": hold_steps, "seed": seed, "obs": obs,
                             "reset_seeds": json.dumps(seeds), "scripted_success": n_success},
         )
     finally:
@@ -220,8 +259,9 @@ def collect(
     return did
 
 
-def load(task: str, episodes: int = 50, seed: int = 0,
-         hold_steps: int = HOLD_STEPS) -> TrajectoryDataset:
-    """The collected dataset as a ``TrajectoryDataset``; missing -> ``DatasetError`` with hint."""
-    return load_trajectories(dataset_id(task, episodes, seed, hold_steps), success_from_infos,
-                             missing_hint=collect_hint(task, episodes, seed, hold_steps))
+def load(task: str, episodes: int = 50, seed: int = 0, hold_steps: int = HOLD_STEPS,
+         obs: str = "state") -> TrajectoryDataset:
+    """The collected dataset as a ``TrajectoryDataset`` (with ``images`` for ``obs="image"``);
+    missing -> ``DatasetError`` with the command that collects it."""
+    return load_trajectories(dataset_id(task, episodes, seed, hold_steps, obs), success_from_infos,
+                             missing_hint=collect_hint(task, episodes, seed, hold_steps, obs))

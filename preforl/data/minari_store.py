@@ -15,6 +15,9 @@ of local datasets, e.g. MuJoCo medium + expert) writes the same way.
 Dict observations (goal environments) are flattened by ``flatten_observations``: the
 ``observation`` entry, then ``desired_goal`` if present (``achieved_goal`` is dropped, it repeats
 part of ``observation``); a dict without ``observation`` concatenates all keys in sorted order.
+An ``image`` entry (uint8 frames, image-based MetaWorld) is not flattened: it is loaded as the
+dataset's ``images`` and the other entries form the state vector. Frames are stored raw
+(lossless), not with Minari's default JPEG encoding.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ import gymnasium as gym
 import minari
 import numpy as np
 from minari.data_collector import EpisodeBuffer
+from minari.dataset.minari_storage import is_image_space
 from minari.namespace import create_namespace, list_local_namespaces
 
 from preforl.data.trajectories import DatasetError, Episode, TrajectoryDataset
@@ -46,6 +50,7 @@ _STALE_TMP_S = 24 * 3600  # temp folders older than this are leftovers of killed
 _ENV_LOCK = threading.Lock()  # the temp root is selected through MINARI_DATASETS_PATH
 
 SuccessRule = Callable[[Any], bool]
+IMAGE_KEY = "image"  # Dict-observation entry holding uint8 frames (H, W, 3)
 
 
 @dataclass(frozen=True)
@@ -175,12 +180,20 @@ def write_dataset(
                 observation_space=observation_space, action_space=action_space,
                 algorithm_name=algorithm_name, author=author, author_email=author_email,
                 code_permalink=code_permalink, description=description,
-                requirements=requirements, data_format="hdf5",
+                requirements=requirements, data_format="hdf5", **_lossless(observation_space),
             )
             dataset.storage.update_metadata(metadata)
         return _publish(tmp_root, dataset_id)
     finally:
         shutil.rmtree(tmp_root, ignore_errors=True)
+
+
+def _lossless(space: gym.Space) -> dict[str, bool]:
+    """Minari JPEG-encodes image spaces by default, which is lossy (frames come back off by a
+    few levels on most pixels); frames are stored raw instead. Other datasets keep Minari's
+    default, so their files (and digests) do not change."""
+    spaces = space.spaces.values() if isinstance(space, gym.spaces.Dict) else [space]
+    return {"jpeg_encoding": False} if any(is_image_space(s) for s in spaces) else {}
 
 
 def _publish(tmp_root: Path, dataset_id: str) -> bool:
@@ -284,7 +297,11 @@ def load_trajectories(
                            f"only continuous Box actions are supported")
     episodes = []
     for ep in dataset.iterate_episodes():
-        obs = flatten_observations(ep.observations)
+        obs, images = ep.observations, None
+        if isinstance(obs, Mapping) and IMAGE_KEY in obs:
+            images = np.asarray(obs[IMAGE_KEY])[:-1]
+            obs = {key: value for key, value in obs.items() if key != IMAGE_KEY}
+        obs = flatten_observations(obs)
         actions = np.asarray(ep.actions).reshape(len(ep.rewards), -1)
         if len(obs) != len(actions) + 1:
             raise DatasetError(f"dataset {dataset_id!r} episode {ep.id} has {len(obs)} "
@@ -296,7 +313,7 @@ def load_trajectories(
                 f"dataset {dataset_id!r} episode {ep.id} has no infos[{err.args[0]!r}]; use a "
                 f"return threshold instead (success_from_return(eta))") from None
         episodes.append(Episode(obs[:-1].reshape(len(actions), -1), actions,
-                                np.asarray(ep.rewards), success))
+                                np.asarray(ep.rewards), success, images))
     return TrajectoryDataset.from_episodes(
         episodes, np.asarray(space.low).ravel(), np.asarray(space.high).ravel(), dataset_id)
 

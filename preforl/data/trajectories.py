@@ -2,7 +2,8 @@
 
 All steps of all trajectories are stored end to end in one tensor per field, so that segment
 sampling (``preforl.segments``) gathers a whole batch with one index operation. Trajectory ``i``
-owns rows ``starts[i] : starts[i] + lengths[i]``.
+owns rows ``starts[i] : starts[i] + lengths[i]``. Image datasets also hold ``images``, one
+uint8 (H, W, 3) frame per row, beside the state vectors in ``observations``.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ class Episode:
     actions: np.ndarray
     rewards: np.ndarray
     success: bool
+    images: np.ndarray | None = None  # (T, H, W, 3) uint8 frames of the same states, if any
 
 
 @dataclass(frozen=True)
@@ -40,6 +42,7 @@ class TrajectoryDataset:
     action_low: torch.Tensor  # (act_dim,) float32, the environment's action bounds
     action_high: torch.Tensor  # (act_dim,)
     dataset_id: str
+    images: torch.Tensor | None = None  # (N, H, W, 3) uint8, image datasets only
 
     @classmethod
     def from_episodes(
@@ -68,6 +71,13 @@ class TrajectoryDataset:
                     f"dataset {dataset_id!r} has {int(bad.sum())} NaN/inf values in {name} "
                     f"(first at step {row}); clean the data or regenerate the dataset"
                 )
+        images = None
+        if any(ep.images is not None for ep in episodes):
+            if any(ep.images is None or len(ep.images) != len(ep.actions) for ep in episodes):
+                raise DatasetError(f"dataset {dataset_id!r} has frames for some steps only; "
+                                   f"regenerate it")
+            images = torch.from_numpy(np.concatenate([ep.images for ep in episodes])
+                                      .astype(np.uint8, copy=False))
         starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
         success = np.array([ep.success for ep in episodes], dtype=bool)
         if not success.any():
@@ -86,6 +96,7 @@ class TrajectoryDataset:
             action_low=torch.as_tensor(action_low, dtype=torch.float32),
             action_high=torch.as_tensor(action_high, dtype=torch.float32),
             dataset_id=dataset_id,
+            images=images,
         )
 
     @property
