@@ -5,7 +5,8 @@ For each environment, the same random-weight policy (the paper's MLP, 1024x1024x
 plays ``--episodes`` episodes twice: with ``evaluate_policy(num_envs=N)`` (one batched policy
 call per step for N envs), and with a plain one-env loop (reset, then ``policy.act`` on one
 observation and ``env.step`` until the episode ends). Episodes are full length (no early stop),
-so both modes step the same episodes; the benchmark checks they give the same returns.
+so both modes step the same episodes; the benchmark checks they give the same returns
+(in fp32; with ``--precision bf16`` it reports how far the returns moved).
 
 Reported per mode: episodes/s, env steps/s, and the share of wall time spent in the policy
 (``MLPPolicy.act``, including the observation -> tensor copy) and in the env (``step`` and
@@ -14,7 +15,8 @@ one-env loop reuses one, built outside the timing). The rest is the evaluator's 
 time the process waits for a core on a shared machine. The speed-up is vectorised / one-env.
 
     python benchmarks/evaluate.py [--envs metaworld:door-open,mujoco:HalfCheetah-v5]
-        [--episodes 20] [--num-envs 10] [--hidden 1024,1024,1024] [--threads 1] [--json]
+        [--episodes 20] [--num-envs 10] [--hidden 1024,1024,1024] [--threads 1]
+        [--precision fp32|bf16] [--json]
 """
 
 from __future__ import annotations
@@ -99,7 +101,7 @@ def one_env_loop(policy: MLPPolicy, env: gym.Env, seeds: list[int]) -> tuple[lis
     return returns, steps
 
 
-def bench(name: str, episodes: int, num_envs: int, hidden: tuple[int, ...]) -> dict:
+def bench(name: str, episodes: int, num_envs: int, hidden: tuple[int, ...], precision: str) -> dict:
     probe = make_env(name)
     obs_dim, act_dim = probe.observation_space.shape[0], probe.action_space.shape[0]
     torch.manual_seed(0)
@@ -108,7 +110,8 @@ def bench(name: str, episodes: int, num_envs: int, hidden: tuple[int, ...]) -> d
                        action_high=torch.as_tensor(probe.action_space.high)).eval()
     seeds = list(range(1_000_000, 1_000_000 + episodes))
     result: dict[str, Any] = {"env": name, "episodes": episodes, "num_envs": num_envs,
-                              "hidden": list(hidden), "threads": torch.get_num_threads()}
+                              "hidden": list(hidden), "threads": torch.get_num_threads(),
+                              "precision": precision}
     modes = {}
     for mode in ("one_env", "vectorised"):
         TIMERS.update(policy=0.0, env=0.0, make=0.0)
@@ -120,7 +123,7 @@ def bench(name: str, episodes: int, num_envs: int, hidden: tuple[int, ...]) -> d
             MLPPolicy.act = timed_act(original)
             try:
                 records = evaluate_policy(policy, functools.partial(make_env, name), seeds,
-                                          num_envs=num_envs)
+                                          num_envs=num_envs, precision=precision)
             finally:
                 MLPPolicy.act = original
             returns, steps = [r.episode_return for r in records], sum(r.length for r in records)
@@ -130,8 +133,11 @@ def bench(name: str, episodes: int, num_envs: int, hidden: tuple[int, ...]) -> d
                        "env_share": TIMERS["env"] / wall, "make_share": TIMERS["make"] / wall,
                        "returns": returns}
     probe.close()
-    np.testing.assert_allclose(modes["vectorised"]["returns"], modes["one_env"]["returns"],
-                               rtol=1e-3, atol=1e-3)  # same episodes (batched matmuls round)
+    if precision == "fp32":  # the same episodes (batched matmuls round differently)
+        np.testing.assert_allclose(modes["vectorised"]["returns"], modes["one_env"]["returns"],
+                                   rtol=1e-3, atol=1e-3)
+    result["max_return_change"] = float(np.max(np.abs(np.subtract(
+        modes["vectorised"]["returns"], modes["one_env"]["returns"]))))  # bf16 against fp32
     for mode in modes.values():
         del mode["returns"]
     result.update(modes)
@@ -149,12 +155,14 @@ def main() -> None:
                         default=(1024, 1024, 1024))
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads of the one-env loop (the evaluator's default is 1)")
+    parser.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                        help="the vectorised evaluator's MLP precision (the one-env loop: fp32)")
     parser.add_argument("--json", action="store_true", help="one JSON object on the last line")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     results = []
     for name in args.envs.split(","):
-        result = bench(name, args.episodes, args.num_envs, args.hidden)
+        result = bench(name, args.episodes, args.num_envs, args.hidden, args.precision)
         results.append(result)
         one, vec = result["one_env"], result["vectorised"]
         print(f"{name}: one-env {one['episodes_per_s']:.2f} ep/s (policy "
@@ -162,7 +170,7 @@ def main() -> None:
               f"vectorised x{args.num_envs} {vec['episodes_per_s']:.2f} ep/s (policy "
               f"{100 * vec['policy_share']:.0f}%, env {100 * vec['env_share']:.0f}%, env build "
               f"{100 * vec['make_share']:.0f}%) | "
-              f"speed-up {result['speedup']:.2f}x")
+              f"speed-up {result['speedup']:.2f}x | max |Δ return| {result['max_return_change']:.3g}")
     if args.json:
         print(json.dumps(results))
 

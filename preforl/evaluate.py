@@ -54,6 +54,7 @@ class EvalJob:
     num_envs: int = 10  # environments stepped in lockstep
     stop_on_success: bool = False  # end an episode at its first success (score is unchanged)
     policy_threads: int = 1  # torch intra-op threads while the job runs (see run_episodes)
+    precision: str = "fp32"  # "bf16": the MLP runs with bf16 weights (see _inference_layout)
 
 
 class Executor(Protocol):
@@ -78,13 +79,15 @@ def evaluate_policy(
     jobs: int = 1,
     num_envs: int = 10,
     stop_on_success: bool = False,
+    precision: str = "fp32",
 ) -> list[EpisodeRecord]:
     """Runs one episode per seed, split into ``jobs`` jobs for the executor; records come back
     in seed order."""
     snapshot = PolicySnapshot.of(policy)
     chunks = [tuple(int(s) for s in chunk) for chunk in np.array_split(np.asarray(seeds), jobs)
               if len(chunk)]
-    batch = [EvalJob(make_env, snapshot, chunk, num_envs, stop_on_success) for chunk in chunks]
+    batch = [EvalJob(make_env, snapshot, chunk, num_envs, stop_on_success, precision=precision)
+             for chunk in chunks]
     results = (executor or LocalExecutor()).map(run_episodes, batch)
     return [record for records in results for record in records]
 
@@ -106,7 +109,7 @@ def run_episodes(job: EvalJob) -> list[EpisodeRecord]:
 
 
 def _run_episodes(job: EvalJob) -> list[EpisodeRecord]:
-    policy = _inference_layout(job.policy.build())
+    policy = _inference_layout(job.policy.build(), job.precision)
     pending = list(job.seeds)
     envs = [job.make_env() for _ in range(min(job.num_envs, len(pending)))]
     slots: list[dict[str, Any] | None] = [None] * len(envs)
@@ -140,14 +143,22 @@ def _run_episodes(job: EvalJob) -> list[EpisodeRecord]:
     return sorted(records.values(), key=lambda record: order[record.seed])
 
 
-def _inference_layout(policy: MLPPolicy) -> MLPPolicy:
+def _inference_layout(policy: MLPPolicy, precision: str) -> MLPPolicy:
     """Stores each Linear weight (out, in) as the transposed view of a row-major (in, out)
     matrix: the same values, but ``x @ W.T`` then needs no transposed operand, which MKL's
-    small-batch GEMM runs faster (1024x1024 layers, 10 rows, one thread: 2.3 -> 1.4 ms)."""
+    small-batch GEMM runs faster (1024x1024 layers, 10 rows, one thread: 2.3 -> 1.4 ms).
+
+    ``precision="bf16"`` also casts the MLP's weights to bf16, as the matmuls of a policy
+    trained under bf16 autocast were computed (a 1024x3 MLP, 50 rows, one thread: ~2.2 -> ~0.8
+    ms); the encoder, the action squashing and the returned actions stay fp32."""
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float32
     for module in policy.modules():
         if isinstance(module, torch.nn.Linear):
-            weight = module.weight.detach().t().contiguous().t()
+            cast = dtype if any(module is layer for layer in policy.net) else torch.float32
+            weight = module.weight.detach().to(cast).t().contiguous().t()
             module.weight = torch.nn.Parameter(weight, requires_grad=False)
+            if module.bias is not None:
+                module.bias = torch.nn.Parameter(module.bias.detach().to(cast), requires_grad=False)
     return policy
 
 

@@ -66,7 +66,8 @@ def evaluator(suite: Suite, task: str, config: TrainConfig, executor: Executor |
 
     def evaluate(policy: MLPPolicy) -> dict[str, float]:
         records = evaluate_policy(policy, make_env, seeds, executor=executor, jobs=jobs,
-                                  stop_on_success=suite.stop_on_success)
+                                  stop_on_success=suite.stop_on_success,
+                                  precision=config.precision)
         return suite.score(task, records)
 
     return evaluate

@@ -47,12 +47,15 @@ def assert_matches_one_env_loop(make_env, obs_dim, act_dim, seeds, encoder=None,
     policy = MLPPolicy(obs_dim, act_dim, (16,), kind="fixed_var", encoder=encoder,
                        action_low=-torch.ones(act_dim), action_high=torch.ones(act_dim))
     stop = options.pop("stop_on_success", False)
-    vectorised = evaluate_policy(policy, make_env, seeds, stop_on_success=stop, **options)
+    precision = options.pop("precision", "fp32")
+    vectorised = evaluate_policy(policy, make_env, seeds, stop_on_success=stop,
+                                 precision=precision, **options)
     snapshot = PolicySnapshot.of(policy)
-    single = [run_episodes(EvalJob(make_env, snapshot, (s,), num_envs=1, stop_on_success=stop))[0]
-              for s in seeds]
+    single = [run_episodes(EvalJob(make_env, snapshot, (s,), num_envs=1, stop_on_success=stop,
+                                   precision=precision))[0] for s in seeds]
     assert [r.seed for r in vectorised] == list(seeds)
+    tolerance = 1e-5 if precision == "fp32" else 1e-2  # bf16 rounds each layer's output
     for a, b in zip(vectorised, single, strict=True):
         assert (a.seed, a.length, a.success) == (b.seed, b.length, b.success)
-        assert a.episode_return == pytest.approx(b.episode_return, rel=1e-5, abs=1e-9)
+        assert a.episode_return == pytest.approx(b.episode_return, rel=tolerance, abs=1e-9)
     return vectorised

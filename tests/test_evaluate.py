@@ -1,0 +1,50 @@
+"""Evaluation in the training precision: bf16 weights for the MLP, fp32 everywhere else."""
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from preforl.evaluate import EvalJob, PolicySnapshot, _inference_layout, run_episodes
+from preforl.policy import MLPPolicy
+from tests.conftest import assert_matches_one_env_loop
+
+
+def make_policy(obs_dim=17, act_dim=6):
+    torch.manual_seed(0)
+    return MLPPolicy(obs_dim, act_dim, (1024, 1024, 1024), kind="fixed_var",
+                     action_low=-2 * torch.ones(act_dim), action_high=torch.ones(act_dim))
+
+
+def test_bf16_layout_casts_only_the_mlp_and_stays_close_to_fp32():
+    snapshot = PolicySnapshot.of(make_policy())
+    fp32 = _inference_layout(snapshot.build(), "fp32")
+    bf16 = _inference_layout(snapshot.build(), "bf16")
+    assert {layer.weight.dtype for layer in bf16.net if isinstance(layer, torch.nn.Linear)} == {
+        torch.bfloat16}
+    assert bf16.action_center.dtype == torch.float32
+    obs = torch.randn(50, 17)
+    with torch.no_grad():
+        reference = make_policy().double().act(obs.double())  # float64, original layout
+        a32, a16 = fp32.act(obs), bf16.act(obs)
+    assert a16.dtype == torch.float32
+    torch.testing.assert_close(a32.double(), reference, rtol=0, atol=1e-5)
+    gap = (a16.double() - reference).abs().max().item()
+    assert 0 < gap < 0.03 * 3  # bf16 moved the actions, by a few % of the range (3) at most
+
+
+def pendulum():
+    return gym.make("Pendulum-v1")
+
+
+def test_bf16_vectorised_evaluation_matches_the_one_env_loop():
+    records = assert_matches_one_env_loop(pendulum, 3, 1, list(range(1_000_000, 1_000_004)),
+                                          precision="bf16", num_envs=3)
+    assert all(r.length == 200 for r in records)
+
+
+def test_bf16_evaluation_is_deterministic():
+    job = EvalJob(pendulum, PolicySnapshot.of(make_policy(3, 1)), (1_000_000, 1_000_001),
+                  num_envs=2, precision="bf16")
+    first, again = run_episodes(job), run_episodes(job)
+    assert [r.episode_return for r in first] == [r.episode_return for r in again]
+    assert np.isfinite([r.episode_return for r in first]).all()
