@@ -54,8 +54,8 @@ class PairSampler:
                 f"state vectors only; collect the image dataset (e.g. python -m preforl collect "
                 f"--suite metaworld --task TASK --obs image) or use obs=state"
             )
-        frames = dataset.images if config.obs == "image" else None
-        self.observations = (dataset.observations if frames is None else frames).to(device)
+        self.observations = (dataset.images if config.obs == "image" else
+                             dataset.observations).to(device)
         self.actions = dataset.actions.to(device)
         self.low = dataset.action_low.to(device)
         self.high = dataset.action_high.to(device)

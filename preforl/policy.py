@@ -71,7 +71,9 @@ class MLPPolicy(nn.Module):
         (..., obs_dim) float, or (..., H, W, 3) uint8 frames with an encoder."""
         if self.encoder is not None:
             obs = self.encoder(obs)
-        out = self.net(obs.to(self.net[0].weight.dtype)).float()  # a no-op unless the MLP is bf16
+        if not torch.is_autocast_enabled(obs.device.type):  # autocast casts for itself
+            obs = obs.to(self.net[0].weight.dtype)  # bf16 for preforl.evaluate's bf16 weights
+        out = self.net(obs).float()
         raw_mean = out[..., : self.act_dim]
         mean = self.action_center + self.action_half_range * torch.tanh(raw_mean)
         if self.kind == "fixed_var":

@@ -67,8 +67,9 @@ def sigma_effect(results: list[RunResult], path: Path) -> Path | None:
             for run in runs:
                 if run.suite == suite and run.task == task:
                     points[float(run.params["sigma"])].append(run.score)
-            means, stds = zip(*(mean_std(points[s]) for s in sorted(points)), strict=True)
-            ax.errorbar([sigmas.index(s) for s in sorted(points)], means, yerr=stds, marker="o",
+            swept = sorted(points)
+            means, stds = zip(*(mean_std(points[s]) for s in swept), strict=True)
+            ax.errorbar([sigmas.index(s) for s in swept], means, yerr=stds, marker="o",
                         capsize=3, label=task)
         ax.set_xticks(range(len(sigmas)), [f"{100 * s:g}%" for s in sigmas])
         ax.set_xlabel("σ (% of the action range)", fontsize=8)

@@ -60,7 +60,7 @@ def build_report(tracking_uri: str, experiments: list[str], out: str | Path, *,
     client = make_client(tracking_uri)
     runs = load_runs(client, experiments)
     if not runs.results:
-        skipped = ", ".join(f"{n} {why}" for why, n in sorted(runs.skipped.items()))
+        skipped = runs.skipped_text
         raise TrackingError(
             f"experiment(s) {', '.join(experiments)} at {tracking_uri} hold no finished, "
             f"evaluated trial run{f' ({skipped})' if skipped else ''}: run or finish a sweep "
@@ -94,7 +94,7 @@ def build_report(tracking_uri: str, experiments: list[str], out: str | Path, *,
 
 def _summary(report: Report, tracking_uri: str) -> list[str]:
     runs = report.runs
-    skipped = ", ".join(f"{n} {why}" for why, n in sorted(runs.skipped.items()))
+    skipped = runs.skipped_text
     missing = [str(s.number) for s in TABLES if s.number not in {t.spec.number for t in report.tables}]
     lines = [f"Built {datetime.now(UTC):%Y-%m-%d %H:%M} UTC from {tracking_uri}: "
              f"{len(runs.results)} finished trial runs" + (f" (left out: {skipped})" if skipped else "")

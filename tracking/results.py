@@ -46,6 +46,11 @@ class LoadedRuns:
     parent_run_ids: list[str]  # the sweeps' parent runs, where the report is logged
     skipped: Counter = field(default_factory=Counter)  # reason -> number of trial runs
 
+    @property
+    def skipped_text(self) -> str:
+        """``"1 failed, 2 running"``; empty when no trial run was left out."""
+        return ", ".join(f"{n} {why}" for why, n in sorted(self.skipped.items()))
+
 
 def load_runs(client: MlflowClient, experiments: list[str]) -> LoadedRuns:
     """Every finished, evaluated trial run of the named experiments."""

@@ -110,7 +110,7 @@ def build_table(spec: TableSpec, results: list[RunResult]) -> Table | None:
     paper = table_cells(spec.number)
     scores: dict[tuple[str, tuple], list[float]] = defaultdict(list)
     for run in runs:
-        scores[(run.task, column_key(spec, run))].append(run.score)
+        scores[(run.task, _column_key(spec, run))].append(run.score)
     columns = _columns(spec, paper, {key for _, key in scores})
     cells: dict[tuple[str, Column], Cell] = {}
     for column in columns:
@@ -129,7 +129,7 @@ def build_table(spec: TableSpec, results: list[RunResult]) -> Table | None:
     return Table(spec, tasks, tuple(columns), _embolden(cells, tasks, columns), len(runs))
 
 
-def column_key(spec: TableSpec, run: RunResult) -> tuple[str | float, str]:
+def _column_key(spec: TableSpec, run: RunResult) -> tuple[str | float, str]:
     """(algorithm or swept value, the run's other swept values): the column a run counts in."""
     if spec.param:
         return _value(run.params[spec.param]), run.setting(without=spec.param)
