@@ -14,7 +14,7 @@ Reported per mode: episodes/s, env steps/s, and the share of wall time spent in 
 one-env loop reuses one, built outside the timing). The rest is the evaluator's own Python and
 time the process waits for a core on a shared machine. The speed-up is vectorised / one-env.
 
-    python benchmarks/evaluate.py [--envs metaworld:door-open,mujoco:HalfCheetah-v5]
+    python benchmarks/evaluate.py [--envs metaworld:door-open,gym:HalfCheetah-v5]
         [--episodes 20] [--num-envs 10] [--hidden 1024,1024,1024] [--threads 1]
         [--precision fp32|bf16] [--json]
 """
@@ -60,14 +60,24 @@ class TimedEnv(gym.Wrapper):
 
 
 def make_env(name: str) -> gym.Env:
+    """``metaworld:TASK`` and ``maze2d:TASK``: the suite's evaluation env; ``gym:ENV_ID``: a
+    gymnasium env (goal dicts flattened, as preforl.data.d4rl does for Adroit and AntMaze)."""
     start = time.perf_counter()
     kind, _, env_id = name.partition(":")
     if kind == "metaworld":
         from preforl.data import metaworld
 
         env = metaworld.make_env(env_id)
+    elif kind == "maze2d":
+        from preforl.data import maze2d
+
+        env = maze2d.make_eval_env(env_id)
+    elif kind == "gym":
+        from preforl.data import d4rl
+
+        env = d4rl.make_env(gym.spec(env_id).to_json())
     else:
-        env = gym.make(env_id)
+        raise SystemExit(f"--envs: {name!r} is not metaworld:TASK, maze2d:TASK or gym:ENV_ID")
     TIMERS["make"] += time.perf_counter() - start
     return TimedEnv(env)
 
@@ -147,8 +157,8 @@ def bench(name: str, episodes: int, num_envs: int, hidden: tuple[int, ...], prec
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--envs", default="metaworld:door-open,mujoco:HalfCheetah-v5",
-                        help="comma-separated metaworld:TASK or mujoco:ENV_ID")
+    parser.add_argument("--envs", default="metaworld:door-open,gym:HalfCheetah-v5",
+                        help="comma-separated metaworld:TASK, maze2d:TASK or gym:ENV_ID")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--num-envs", type=int, default=10)
     parser.add_argument("--hidden", type=lambda s: tuple(int(h) for h in s.split(",")),

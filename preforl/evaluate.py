@@ -109,8 +109,9 @@ def run_episodes(job: EvalJob) -> list[EpisodeRecord]:
 
 
 def _run_episodes(job: EvalJob) -> list[EpisodeRecord]:
-    policy = _inference_layout(job.policy.build(), job.precision)
     pending = list(job.seeds)
+    policy = _inference_layout(job.policy.build(), job.precision,
+                               min(job.num_envs, len(pending)))
     envs = [job.make_env() for _ in range(min(job.num_envs, len(pending)))]
     slots: list[dict[str, Any] | None] = [None] * len(envs)
     observations: list[np.ndarray | None] = [None] * len(envs)
@@ -143,23 +144,61 @@ def _run_episodes(job: EvalJob) -> list[EpisodeRecord]:
     return sorted(records.values(), key=lambda record: order[record.seed])
 
 
-def _inference_layout(policy: MLPPolicy, precision: str) -> MLPPolicy:
-    """Stores each Linear weight (out, in) as the transposed view of a row-major (in, out)
-    matrix: the same values, but ``x @ W.T`` then needs no transposed operand, which MKL's
-    small-batch GEMM runs faster (1024x1024 layers, 10 rows, one thread: 2.3 -> 1.4 ms).
+def _inference_layout(policy: MLPPolicy, precision: str, batch_size: int) -> MLPPolicy:
+    """The evaluated policy's MLP, laid out for small-batch CPU inference (same values).
 
-    ``precision="bf16"`` also casts the MLP's weights to bf16, as the matmuls of a policy
-    trained under bf16 autocast were computed (a 1024x3 MLP, 50 rows, one thread: ~2.2 -> ~0.8
-    ms); the encoder, the action squashing and the returned actions stay fp32."""
+    fp32: each Linear weight (out, in) becomes the transposed view of a row-major (in, out)
+    matrix, so ``x @ W.T`` needs no transposed operand, which MKL's small-batch GEMM runs faster
+    (1024x1024 layers, 10 rows, one thread: 2.3 -> 1.4 ms).
+
+    bf16 (a policy trained under bf16 autocast, whose matmuls were computed in bf16): where
+    oneDNN has bf16 kernels, each Linear and the ReLU after it become one ``PackedLinear``
+    (a 1024x3 MLP, 50 rows, one thread: fp32 ~2.2 ms, bf16 ~0.75 ms, bf16 prepacked ~0.5 ms);
+    elsewhere plain bf16 Linears. The encoder, the action squashing and the returned actions
+    stay fp32."""
+    if precision == "bf16" and PackedLinear.available():
+        layers = list(policy.net)
+        packed = []
+        for index, layer in enumerate(layers):
+            if isinstance(layer, torch.nn.Linear):
+                relu = index + 1 < len(layers) and isinstance(layers[index + 1], torch.nn.ReLU)
+                packed.append(PackedLinear(layer, batch_size, relu=relu))
+            elif not (isinstance(layer, torch.nn.ReLU) and isinstance(layers[index - 1],
+                                                                       torch.nn.Linear)):
+                packed.append(layer)
+        policy.net = torch.nn.Sequential(*packed)
+        return policy
     dtype = torch.bfloat16 if precision == "bf16" else torch.float32
-    for module in policy.modules():
+    for module in policy.net:
         if isinstance(module, torch.nn.Linear):
-            cast = dtype if any(module is layer for layer in policy.net) else torch.float32
-            weight = module.weight.detach().to(cast).t().contiguous().t()
+            weight = module.weight.detach().to(dtype).t().contiguous().t()
             module.weight = torch.nn.Parameter(weight, requires_grad=False)
             if module.bias is not None:
-                module.bias = torch.nn.Parameter(module.bias.detach().to(cast), requires_grad=False)
+                module.bias = torch.nn.Parameter(module.bias.detach().to(dtype), requires_grad=False)
     return policy
+
+
+class PackedLinear(torch.nn.Module):
+    """A bf16 ``Linear`` (and the ReLU after it, with ``relu``) for inference, whose weight
+    oneDNN reorders once, up front, into the blocked layout its matmul kernels read: a plain
+    bf16 weight is reordered on every call, most of a small batch's cost. ``batch_size`` is the
+    row count oneDNN picks the layout for; any other count gives the same results."""
+
+    def __init__(self, linear: torch.nn.Linear, batch_size: int, *, relu: bool) -> None:
+        super().__init__()
+        weight = linear.weight.detach().to(torch.bfloat16)
+        self.register_buffer("weight", torch.ops.mkldnn._reorder_linear_weight(weight, batch_size))
+        bias = None if linear.bias is None else linear.bias.detach().to(torch.bfloat16)
+        self.register_buffer("bias", bias)
+        self.activation = "relu" if relu else "none"
+
+    @staticmethod
+    def available() -> bool:
+        return torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.ops.mkldnn._linear_pointwise(x, self.weight, self.bias, self.activation,
+                                                  [], "")
 
 
 def _start(env: gym.Env, seed: int) -> tuple[dict[str, Any], np.ndarray]:

@@ -66,7 +66,7 @@ def evaluator(suite: Suite, task: str, config: TrainConfig, executor: Executor |
 
     def evaluate(policy: MLPPolicy) -> dict[str, float]:
         records = evaluate_policy(policy, make_env, seeds, executor=executor, jobs=jobs,
-                                  stop_on_success=suite.stop_on_success,
+                                  num_envs=suite.eval_envs, stop_on_success=suite.stop_on_success,
                                   precision=config.precision)
         return suite.score(task, records)
 

@@ -42,6 +42,10 @@ class Suite:
     eval_seeds: Callable[[str, int, int], list[int]]  # (task, run seed, n) -> episode seeds
     score: Callable[[str, Sequence[EpisodeRecord]], dict[str, float]]  # (task, episodes)
     stop_on_success: bool = False  # episodes may end at first success without changing score
+    # Environments an evaluation job steps in lockstep, one batched policy call per step for
+    # all: more make each episode's share of the policy cheaper, but every env is built anew
+    # per evaluation (benchmarks/evaluate.py; the measured choices are in the README).
+    eval_envs: int = 10
     collect: Callable[..., str] | None = None  # generates the dataset (generated suites only)
     # algo=cpl's dataset where it differs from load_dataset's (maze2d: relabelled failures, D-)
     cpl_dataset: Callable[[str], TrajectoryDataset] | None = None
@@ -182,6 +186,7 @@ SUITES: dict[str, Suite] = {
         env_factory=lambda task: functools.partial(maze2d.make_eval_env, task),
         eval_seeds=lambda task, seed, n: maze2d.eval_seeds(n, seed),
         score=lambda task, records: goals_score(records),
+        eval_envs=25,
         collect=maze2d.collect,
         cpl_dataset=lambda task: maze2d.load_relabelled(task),
     ),
@@ -204,6 +209,7 @@ SUITES: dict[str, Suite] = {
         env_factory=lambda task: mujoco.env_factory(task),
         eval_seeds=lambda task, seed, n: d4rl.eval_seeds(n, seed),
         score=mujoco.score,
+        eval_envs=50,
     ),
     "antmaze": Suite(
         name="antmaze",
@@ -215,6 +221,7 @@ SUITES: dict[str, Suite] = {
         eval_seeds=lambda task, seed, n: d4rl.eval_seeds(n, seed),
         score=lambda task, records: success_score(records),
         stop_on_success=True,
+        eval_envs=50,
     ),
 }
 

@@ -2,9 +2,11 @@
 
 import gymnasium as gym
 import numpy as np
+import pytest
 import torch
+import torch.nn.functional as F
 
-from preforl.evaluate import EvalJob, PolicySnapshot, _inference_layout, run_episodes
+from preforl.evaluate import EvalJob, PackedLinear, PolicySnapshot, _inference_layout, run_episodes
 from preforl.policy import MLPPolicy
 from tests.conftest import assert_matches_one_env_loop
 
@@ -15,12 +17,19 @@ def make_policy(obs_dim=17, act_dim=6):
                      action_low=-2 * torch.ones(act_dim), action_high=torch.ones(act_dim))
 
 
-def test_bf16_layout_casts_only_the_mlp_and_stays_close_to_fp32():
+@pytest.mark.parametrize("prepacked", [True, False], ids=["prepacked", "plain-bf16"])
+def test_bf16_layout_casts_only_the_mlp_and_stays_close_to_fp32(prepacked, monkeypatch):
+    if prepacked and not PackedLinear.available():
+        pytest.skip("this CPU's oneDNN has no bf16 kernels")
+    if not prepacked:  # the layout of CPUs without them
+        monkeypatch.setattr(PackedLinear, "available", staticmethod(lambda: False))
     snapshot = PolicySnapshot.of(make_policy())
-    fp32 = _inference_layout(snapshot.build(), "fp32")
-    bf16 = _inference_layout(snapshot.build(), "bf16")
-    assert {layer.weight.dtype for layer in bf16.net if isinstance(layer, torch.nn.Linear)} == {
-        torch.bfloat16}
+    fp32 = _inference_layout(snapshot.build(), "fp32", 50)
+    bf16 = _inference_layout(snapshot.build(), "bf16", 50)
+    layers = [layer for layer in bf16.net if not isinstance(layer, torch.nn.ReLU)]
+    assert len(layers) == 4 and {layer.weight.dtype for layer in layers} == {torch.bfloat16}
+    assert all(layer.weight.dtype == torch.float32 for layer in fp32.net
+               if isinstance(layer, torch.nn.Linear))
     assert bf16.action_center.dtype == torch.float32
     obs = torch.randn(50, 17)
     with torch.no_grad():
@@ -30,6 +39,25 @@ def test_bf16_layout_casts_only_the_mlp_and_stays_close_to_fp32():
     torch.testing.assert_close(a32.double(), reference, rtol=0, atol=1e-5)
     gap = (a16.double() - reference).abs().max().item()
     assert 0 < gap < 0.03 * 3  # bf16 moved the actions, by a few % of the range (3) at most
+
+
+def test_prepacked_bf16_layers_compute_the_plain_bf16_linears():
+    if not PackedLinear.available():
+        pytest.skip("this CPU's oneDNN has no bf16 kernels (the plain bf16 layout is used)")
+    policy = make_policy()
+    bf16 = _inference_layout(PolicySnapshot.of(policy).build(), "bf16", 50)
+    assert [type(layer) for layer in bf16.net] == [PackedLinear] * 4  # ReLUs fused in
+    assert [layer.activation for layer in bf16.net] == ["relu"] * 3 + ["none"]
+    linears = [layer for layer in policy.net if isinstance(layer, torch.nn.Linear)]
+    for rows in (1, 7, 50, 64):  # the layout was picked for 50 rows; any count works
+        obs = torch.randn(rows, 17)
+        with torch.no_grad():
+            x = obs.bfloat16()  # the same chain with plain bf16 weights, one Linear at a time
+            for index, layer in enumerate(linears):
+                x = F.linear(x, layer.weight.bfloat16(), layer.bias.bfloat16())
+                x = torch.relu(x) if index < len(linears) - 1 else x
+            expected = policy.action_center + policy.action_half_range * torch.tanh(x.float())
+            torch.testing.assert_close(bf16.act(obs), expected, rtol=0, atol=1e-6)
 
 
 def pendulum():

@@ -178,6 +178,24 @@ def test_suite_evaluation_counts_goals_over_full_episodes():
     assert all(r.episode_return == int(r.episode_return) >= 0 for r in records)
 
 
+def test_the_run_evaluates_on_the_suites_number_of_lockstep_envs(monkeypatch):
+    import preforl.run
+    from preforl.config import TrainConfig
+
+    calls = []
+
+    def fake_evaluate_policy(policy, make_env, seeds, **options):
+        calls.append((len(seeds), options["num_envs"], options["precision"]))
+        return [EpisodeRecord(seed, 1.0, True, 10) for seed in seeds]
+
+    monkeypatch.setattr(preforl.run, "evaluate_policy", fake_evaluate_policy)
+    suite = get_suite("maze2d")
+    config = TrainConfig(eval_episodes=50, precision="bf16")
+    score = preforl.run.evaluator(suite, "umaze", config)(policy=None)
+    assert calls == [(50, suite.eval_envs, "bf16")] and suite.eval_envs == 25
+    assert score["score"] == 1.0
+
+
 # --- datasets -----------------------------------------------------------------------------------
 
 def test_tiny_dataset_loads_as_d_plus_with_the_right_shapes(root):
