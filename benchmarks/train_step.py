@@ -5,21 +5,25 @@ compares it with this machine's measured matmul peak.
     python benchmarks/train_step.py --obs-dim 39 --act-dim 4 --hidden 1024,1024,1024 \
         --batch-size 64 --k 100 --precision bf16 --json  # one setting; JSON on the last line
     python benchmarks/train_step.py --obs image --encoder conv --precision bf16 --json
-    python benchmarks/train_step.py --obs image --encoder resnet50 --batch-size 2 \
-        --warmup 1 --min-steps 3 --precision bf16      # Table 11 has batch 64: see README
+    python benchmarks/train_step.py --obs image --encoder resnet50 --encoder-chunk 400 \
+        --warmup 0 --min-steps 2 --seconds 0 --precision bf16   # Table 11's size (6400 frames)
 
 FLOPs are the step's necessary matmul work: forward 2·N·Σ(in·out) over the layers for the
 N = batch·k positive states (one pass serves every negative), backward twice that minus the
 input gradient of the first layer, which nothing needs. With ``--obs image`` (84x84 uint8
 frames, the ``metaworld-image`` preset: Table 11's batch 64 and k 100) the encoder's
 convolutions count too: FLOPs are then those torch's FlopCounterMode sees in one step
-(convolutions and matmuls, forward and backward; autograd computes no gradient for the frames).
+(convolutions and matmuls, forward and backward; autograd computes no gradient for the frames;
+with ``--encoder-chunk`` the encoder's second forward pass too). Peak memory: the process's
+peak resident set (CPU; it includes the dataset and every setting timed before) or the CUDA
+allocator's peak for the setting.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import resource
 import sys
 import time
 from pathlib import Path
@@ -32,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from preforl.config import TrainConfig  # noqa: E402
 from preforl.data.trajectories import Episode, TrajectoryDataset  # noqa: E402
-from preforl.trainer import Trainer  # noqa: E402
+from preforl.trainer import Trainer, resolve_device  # noqa: E402
 
 PRESETS = {  # the paper's sizes (Tables 10 and 11)
     "metaworld": dict(obs_dim=39, act_dim=4, hidden=(1024, 1024, 1024), batch_size=64, k=100,
@@ -64,20 +68,35 @@ def step_flops(obs_dim: int, act_dim: int, hidden: tuple[int, ...], states: int)
     return 3 * forward - 2 * states * sizes[0] * sizes[1]
 
 
-def matmul_peak(dtype: torch.dtype, size: int = 2048, seconds: float = 2.0) -> float:
+def synchronize(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def matmul_peak(dtype: torch.dtype, device: torch.device, size: int = 2048,
+                seconds: float = 2.0) -> float:
     """Best FLOP/s of a square matmul over a few timed bursts."""
-    a = torch.randn(size, size).to(dtype)
-    b = torch.randn(size, size).to(dtype)
+    size = size if device.type == "cpu" else 8192
+    a = torch.randn(size, size, device=device).to(dtype)
+    b = torch.randn(size, size, device=device).to(dtype)
     for _ in range(3):
         a @ b
     best = 0.0
     deadline = time.perf_counter() + seconds
     while time.perf_counter() < deadline:
+        synchronize(device)
         start = time.perf_counter()
         for _ in range(5):
             a @ b
+        synchronize(device)
         best = max(best, 5 * 2 * size**3 / (time.perf_counter() - start))
     return best
+
+
+def peak_memory_gib(device: torch.device) -> float:
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / 2**30
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
 
 
 def counted_flops(trainer: Trainer) -> float:
@@ -90,23 +109,29 @@ def counted_flops(trainer: Trainer) -> float:
 def time_steps(trainer: Trainer, warmup: int, seconds: float, min_steps: int = 5) -> float:
     for _ in range(warmup):
         trainer.train_step()
+    synchronize(trainer.device)
     count, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds or count < min_steps:
         trainer.train_step()
         count += 1
+        synchronize(trainer.device)
     return count / (time.perf_counter() - start)
 
 
 def bench(obs_dim: int, act_dim: int, hidden: tuple[int, ...], batch_size: int, k: int,
           precision: str, operators: str = "action", trajectories: int = 50, failures: int = 0,
           seconds: float = 10.0, peaks: dict[str, float] | None = None, obs: str = "state",
-          encoder: str = "conv", warmup: int = 5, min_steps: int = 5) -> dict:
+          encoder: str = "conv", warmup: int = 5, min_steps: int = 5, encoder_chunk: int = 0,
+          device: str = "cpu") -> dict:
     image = obs == "image"
     dataset = synthetic_dataset(obs_dim, act_dim, trajectories, failures, images=image)
     config = TrainConfig(hidden=hidden, batch_size=batch_size, k=k, window=max(k, 200),
                          precision=precision, operators=operators, eval_episodes=0, obs=obs,
-                         encoder=encoder, pretrained=False)  # random weights: same speed
-    trainer = Trainer(config, dataset, device="cpu")
+                         encoder=encoder, pretrained=False,  # random weights: same speed
+                         encoder_chunk=encoder_chunk)
+    trainer = Trainer(config, dataset, device=device)
+    if trainer.device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(trainer.device)
     if image:  # the counted step is also the first warm-up step
         flops, warmup = counted_flops(trainer), max(warmup - 1, 0)
     else:
@@ -114,14 +139,16 @@ def bench(obs_dim: int, act_dim: int, hidden: tuple[int, ...], batch_size: int, 
     steps_per_s = time_steps(trainer, warmup=warmup, seconds=seconds, min_steps=min_steps)
     peaks = peaks or {}
     peak = peaks.get(precision) or matmul_peak(torch.bfloat16 if precision == "bf16"
-                                               else torch.float32)
-    return {"obs": obs, "encoder": encoder if image else None, "obs_dim": obs_dim,
+                                               else torch.float32, trainer.device)
+    return {"device": str(trainer.device), "obs": obs, "encoder": encoder if image else None,
+            "encoder_chunk": encoder_chunk if image else None, "obs_dim": obs_dim,
             "act_dim": act_dim, "hidden": list(hidden), "batch_size": batch_size, "k": k,
             "precision": precision, "operators": operators, "threads": torch.get_num_threads(),
             "steps_per_s": steps_per_s,
             "states_per_s": steps_per_s * batch_size * k,  # positive states or frames
             "flops_per_step": flops, "achieved_flops": flops * steps_per_s, "peak_flops": peak,
-            "fraction_of_peak": flops * steps_per_s / peak}
+            "fraction_of_peak": flops * steps_per_s / peak,
+            "peak_memory_gib": peak_memory_gib(trainer.device)}
 
 
 def main() -> None:
@@ -138,6 +165,9 @@ def main() -> None:
     parser.add_argument("--obs", choices=("state", "image"), default="state",
                         help=f"image: 84x84 frames through --encoder ({IMAGE_PRESET} sizes)")
     parser.add_argument("--encoder", choices=("conv", "resnet50"), default="conv")
+    parser.add_argument("--encoder-chunk", type=int, default=0,
+                        help="frames per encoder pass (the encoder_chunk hyperparameter)")
+    parser.add_argument("--device", default="cpu", help="cpu | cuda | auto")
     parser.add_argument("--seconds", type=float, default=10.0, help="timed seconds per setting")
     parser.add_argument("--warmup", type=int, default=5, help="untimed steps first")
     parser.add_argument("--min-steps", type=int, default=5, help="timed steps at least")
@@ -148,8 +178,11 @@ def main() -> None:
              ("obs_dim", "act_dim", "hidden", "batch_size", "k", "operators")
              if getattr(args, name) is not None}
     single = bool(given) or args.precision is not None or args.json or args.obs == "image"
-    peaks = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
-    print(f"matmul peak ({torch.get_num_threads()} threads): fp32 {peaks['fp32'] / 1e9:.0f} "
+    device = resolve_device(args.device)
+    peaks = {"fp32": matmul_peak(torch.float32, device),
+             "bf16": matmul_peak(torch.bfloat16, device)}
+    where = f"{torch.get_num_threads()} threads" if device.type == "cpu" else str(device)
+    print(f"matmul peak ({where}): fp32 {peaks['fp32'] / 1e9:.0f} "
           f"GFLOP/s, bf16 {peaks['bf16'] / 1e9:.0f} GFLOP/s")
     precisions = (args.precision,) if args.precision else ("fp32", "bf16")
     if args.obs == "image":
@@ -162,15 +195,18 @@ def main() -> None:
         sizes = {**PRESETS[preset.removesuffix("-image")], **given}
         result = bench(precision=precision, seconds=args.seconds, peaks=peaks, obs=args.obs,
                        encoder=args.encoder, warmup=args.warmup, min_steps=args.min_steps,
-                       **sizes)
+                       encoder_chunk=args.encoder_chunk, device=str(device), **sizes)
         result["fp32_peak_flops"], result["bf16_peak_flops"] = peaks["fp32"], peaks["bf16"]
         results.append(result)
         if args.obs == "image":
-            preset = f"{args.encoder} b{result['batch_size']} k{result['k']}"
-        print(f"{preset:>9} {precision}: {result['steps_per_s']:7.2f} steps/s  "
+            preset = f"{args.encoder} b{result['batch_size']} k{result['k']}" + (
+                f" chunk {args.encoder_chunk}" if args.encoder_chunk else "")
+        print(f"{preset:>9} {precision}: {result['steps_per_s']:7.3g} steps/s "
+              f"({1 / result['steps_per_s']:.3g} s/step)  "
               f"{result['flops_per_step'] / 1e9:6.1f} GFLOP/step  "
               f"{result['achieved_flops'] / 1e9:6.0f} GFLOP/s = "
-              f"{100 * result['fraction_of_peak']:4.1f}% of the {precision} peak")
+              f"{100 * result['fraction_of_peak']:4.1f}% of the {precision} peak  "
+              f"peak memory {result['peak_memory_gib']:.1f} GiB")
     if args.json:
         print(json.dumps(results[0] if len(results) == 1 else results))
 

@@ -49,6 +49,9 @@ class TrainConfig:
     encoder: str = _doc("obs=image: conv (small CNN, the CPU default) | resnet50 (Table 11)", "conv")
     pretrained: bool = _doc("encoder=resnet50: start from the ImageNet weights (false = random "
                             "init, an explicit opt-in)", True)
+    encoder_chunk: int = _doc("obs=image: frames per encoder pass in training (0 = the whole "
+                              "batch in one pass); fewer bound the encoder's memory, with "
+                              "batch-norm statistics per chunk (see preforl.trainer)", 0)
     bc_coeff: float = _doc("weight of an added BC term (CPL's cpl_bc variant; 0 = off)", 0.0)
     n_neighbors: int = _doc("neighbours searched by the state degrader", 10)
     nprobe: int = _doc("IVF lists probed by the state degrader", 10)
@@ -87,6 +90,8 @@ class TrainConfig:
              f"encoder must be one of {', '.join(ENCODERS)}, got {self.encoder!r}"),
             (isinstance(self.pretrained, bool),
              f"pretrained must be true or false, got {self.pretrained!r}"),
+            (self.encoder_chunk >= 0,
+             f"encoder_chunk must be >= 0 (0 = no chunks), got {self.encoder_chunk}"),
             (self.bc_coeff >= 0, f"bc_coeff must be >= 0, got {self.bc_coeff}"),
             (self.n_neighbors >= 1, f"n_neighbors must be >= 1, got {self.n_neighbors}"),
             (self.nprobe >= 1, f"nprobe must be >= 1, got {self.nprobe}"),

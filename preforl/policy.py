@@ -69,11 +69,13 @@ class MLPPolicy(nn.Module):
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Returns (mean, log_std) in fp32; log_std is None for ``fixed_var``. ``obs`` is
         (..., obs_dim) float, or (..., H, W, 3) uint8 frames with an encoder."""
-        if self.encoder is not None:
-            obs = self.encoder(obs)
-        if not torch.is_autocast_enabled(obs.device.type):  # autocast casts for itself
-            obs = obs.to(self.net[0].weight.dtype)  # bf16 for preforl.evaluate's bf16 weights
-        out = self.net(obs).float()
+        return self.head(obs if self.encoder is None else self.encoder(obs))
+
+    def head(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``forward`` after the encoder: (mean, log_std) from states or image features."""
+        if not torch.is_autocast_enabled(features.device.type):  # autocast casts for itself
+            features = features.to(self.net[0].weight.dtype)  # bf16 for bf16 inference weights
+        out = self.net(features).float()
         raw_mean = out[..., : self.act_dim]
         mean = self.action_center + self.action_half_range * torch.tanh(raw_mean)
         if self.kind == "fixed_var":

@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from preforl.config import TrainConfig
 from preforl.data.trajectories import TrajectoryDataset
+from preforl.errors import PreforlError
 from preforl.logger import Logger, NullLogger
 from preforl.loss import pair_logits
 from preforl.pairs import PairBatch, PairSampler
@@ -32,6 +33,13 @@ from preforl.seeding import rng_state, seed_everything, set_rng_state
 Evaluate = Callable[[MLPPolicy], dict[str, float]]
 # Fields a resumed run may change: they say how long and how often, not what is learned.
 SCHEDULE_FIELDS = ("steps", "eval_every", "eval_episodes", "log_every", "checkpoint_every")
+
+
+def policy_inputs(batch: PairBatch) -> torch.Tensor:
+    """What the policy's one forward pass sees: the positive states, then (CPL) the negatives'."""
+    if batch.neg_states is None:
+        return batch.states
+    return torch.cat([batch.states, batch.neg_states])
 
 
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
@@ -77,20 +85,61 @@ class Trainer:
     def train_step(self) -> dict[str, torch.Tensor]:
         """Samples a batch, takes one optimizer step, returns detached train metrics."""
         batch = self.sampler.sample(self.generator, self.noise)
-        loss, metrics = self.loss(batch)
         self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        chunk = self.config.encoder_chunk
+        frames = policy_inputs(batch) if self.policy.encoder is not None and chunk else None
+        if frames is not None and chunk < frames.shape[:-3].numel():
+            metrics = self._chunked_backward(batch, frames, chunk)
+        else:
+            loss, metrics = self.loss(batch)
+            loss.backward()
         self.optimizer.step()
         self.step += 1
         return metrics
 
-    def loss(self, batch: PairBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    def _chunked_backward(self, batch: PairBatch, frames: torch.Tensor, chunk: int
+                          ) -> dict[str, torch.Tensor]:
+        """The loss's gradients, the encoder run on ``chunk`` of the ``frames`` at a time, so its
+        activations never exist for the whole batch (gradient caching, Gao et al., 2021):
+
+        1. encode every frame without a graph, chunk by chunk;
+        2. backpropagate the loss from those features, as a leaf, into the MLP and the features;
+        3. re-encode each chunk with a graph and backpropagate its slice of the features'
+           gradient into the encoder, then free that chunk's graph.
+
+        The gradients are those of encoding each chunk in its own forward pass: exact where
+        the encoder has no batch norm (conv), per-chunk statistics where it has (resnet50, as
+        ghost batch norm). The running statistics are updated once per chunk, in step 1."""
+        encoder = self.policy.encoder
+        chunks = frames.reshape(-1, *frames.shape[-3:]).split(chunk)
+        with torch.no_grad(), self._autocast():
+            features = torch.cat([encoder(part) for part in chunks]).reshape(*frames.shape[:-3], -1)
+        features.requires_grad_()
+        running_stats = {name: value.clone() for name, value in encoder.named_buffers()
+                         if name.endswith(("running_mean", "running_var", "num_batches_tracked"))}
+        loss, metrics = self.loss(batch, features=features)
+        loss.backward()
+        gradients = features.grad.reshape(-1, features.shape[-1]).split(chunk)
+        for part, gradient in zip(chunks, gradients, strict=True):
+            with self._autocast():
+                encoded = encoder(part)
+            encoded.backward(gradient)
+        buffers = dict(encoder.named_buffers())
+        with torch.no_grad():
+            for name, value in running_stats.items():  # undo step 3's second update
+                buffers[name].copy_(value)
+        return metrics
+
+    def loss(self, batch: PairBatch, features: torch.Tensor | None = None
+             ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The step's loss and metrics; ``features`` = the encoder's output for
+        ``policy_inputs(batch)`` when it was computed apart (``_chunked_backward``)."""
         cfg = self.config
-        states = batch.states
-        if batch.neg_states is not None:
-            states = torch.cat([states, batch.neg_states])  # one pass for both sides (CPL)
         with self._autocast():
-            mean, log_std = self.policy(states)
+            if features is None:
+                mean, log_std = self.policy(policy_inputs(batch))
+            else:
+                mean, log_std = self.policy.head(features)
         batch_size = batch.actions.shape[0]
         pos_mean = mean[:batch_size]
         pos_log_std = None if log_std is None else log_std[:batch_size]
@@ -158,7 +207,10 @@ class Trainer:
                    unit="step", dynamic_ncols=True)
         evaluated_at = -1
         while self.step < until:
-            metrics = self.train_step()
+            try:
+                metrics = self.train_step()
+            except torch.OutOfMemoryError as error:
+                raise PreforlError(self._out_of_memory_message(error)) from None
             for name, value in metrics.items():
                 totals[name] = totals.get(name, 0) + value
             count += 1
@@ -181,6 +233,19 @@ class Trainer:
         if checkpoint_path:
             self.save(checkpoint_path)
         return summary
+
+    def _out_of_memory_message(self, error: torch.OutOfMemoryError) -> str:
+        cfg = self.config
+        if cfg.obs == "image":
+            frames = cfg.batch_size * cfg.k * (2 if cfg.algo == "cpl" else 1)
+            fix = (f"set encoder_chunk to encode fewer of the step's {frames} frames at a time "
+                   f"(e.g. --set encoder_chunk=400; see the README's image section), or lower "
+                   f"batch_size")
+        else:
+            fix = "lower batch_size or k, or use precision=bf16"
+        first_line = str(error).strip().splitlines()[0] if str(error).strip() else "no details"
+        return (f"out of {self.device.type} memory at step {self.step + 1} ({first_line}); {fix}. "
+                f"A resumed run continues from its last checkpoint")
 
     def run_evaluation(self, evaluate: Evaluate) -> dict[str, float]:
         """Evaluates the current policy and logs ``eval/*`` at the current step."""

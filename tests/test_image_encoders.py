@@ -12,7 +12,7 @@ import torch
 from preforl import resnet
 from preforl.config import TrainConfig
 from preforl.encoders import build_encoder
-from preforl.errors import DatasetError, PreforlError, SuiteError
+from preforl.errors import ConfigError, DatasetError, PreforlError, SuiteError
 from preforl.loss import preforl_loss
 from preforl.policy import log_prob
 from preforl.suites import get_suite
@@ -207,6 +207,73 @@ def test_shared_encoding_matches_encoding_every_negative_separately():
     torch.testing.assert_close(loss, reference)
     for a, b in zip(shared, separate, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+
+
+def _one_step(config, data, chunk_reference=0):
+    """One step's gradients and buffers; with ``chunk_reference`` the encoder's trunk encodes
+    that many frames per forward pass inside one ordinary autograd graph (the reference)."""
+    trainer = Trainer(config, data, device="cpu")
+    if chunk_reference:
+        trunk = trainer.policy.encoder.trunk
+        whole = trunk.forward
+        trunk.forward = lambda x: torch.cat([whole(part) for part in x.split(chunk_reference)])
+    trainer.train_step()
+    grads = {name: p.grad.clone() for name, p in trainer.policy.named_parameters()}
+    return grads, {name: b.clone() for name, b in trainer.policy.named_buffers()}
+
+
+def _assert_same(a, b, rtol, atol=0.0):
+    assert a.keys() == b.keys()
+    for name in a:
+        torch.testing.assert_close(a[name], b[name], rtol=rtol, atol=atol, msg=name)
+
+
+@pytest.mark.parametrize("encoder", ["conv", "resnet50"])
+def test_chunked_encoding_gives_the_gradients_of_encoding_each_chunk_in_its_own_pass(encoder):
+    data = image_dataset()
+    config = TrainConfig(**{**IMAGE, "batch_size": 2, "k": 5}, encoder=encoder)  # 10 frames
+    chunked = config.replace(encoder_chunk=4)  # chunks of 4, 4 and 2 frames
+    grads, buffers = _one_step(chunked, data)
+    reference_grads, reference_buffers = _one_step(config, data, chunk_reference=4)
+    _assert_same(grads, reference_grads, rtol=1e-4, atol=1e-7)
+    # One running-statistics update per chunk, as in the reference (resnet50's batch norms).
+    _assert_same(buffers, reference_buffers, rtol=0)
+    whole_grads, _ = _one_step(config, data)
+    if encoder == "conv":  # no batch norm: chunks change nothing
+        _assert_same(grads, whole_grads, rtol=1e-4, atol=1e-7)
+    else:  # batch-norm statistics per chunk, not over the 10 frames
+        assert not torch.allclose(grads["encoder.trunk.conv1.weight"],
+                                  whole_grads["encoder.trunk.conv1.weight"], rtol=1e-2)
+
+
+def test_chunked_encoding_bounds_each_encoder_pass_and_trains_in_bf16():
+    config = TrainConfig(**IMAGE, encoder_chunk=5, precision="bf16")  # 12 frames per step
+    trainer = Trainer(config, image_dataset(), device="cpu")
+    seen = []
+    trainer.policy.encoder.trunk.register_forward_hook(
+        lambda m, i, o: seen.append((i[0].shape[0], torch.is_grad_enabled())))
+    before = {name: p.detach().clone() for name, p in trainer.policy.named_parameters()}
+    metrics = trainer.train_step()
+    assert seen == [(5, False), (5, False), (2, False), (5, True), (5, True), (2, True)]
+    assert all(torch.isfinite(v) for v in metrics.values())
+    assert all(not torch.equal(p, before[name]) for name, p in trainer.policy.named_parameters())
+    with pytest.raises(ConfigError, match="encoder_chunk must be >= 0"):
+        config.replace(encoder_chunk=-1)
+
+
+def test_running_out_of_memory_names_encoder_chunk(monkeypatch):
+    trainer = Trainer(TrainConfig(**IMAGE, steps=2), image_dataset(), device="cpu")
+
+    def out_of_memory():
+        raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 38.00 GiB")
+
+    monkeypatch.setattr(trainer, "train_step", out_of_memory)
+    with pytest.raises(PreforlError) as error:
+        trainer.fit()
+    message = str(error.value)
+    for fragment in ("out of cpu memory at step 1", "Tried to allocate 38.00 GiB",
+                     "encoder_chunk", "12 frames", "last checkpoint"):
+        assert fragment in message
 
 
 def test_image_run_resumes_bit_identically(tmp_path):
