@@ -156,17 +156,11 @@ def _inference_layout(policy: MLPPolicy, precision: str, batch_size: int) -> MLP
     (a 1024x3 MLP, 50 rows, one thread: fp32 ~2.2 ms, bf16 ~0.75 ms, bf16 prepacked ~0.5 ms);
     elsewhere plain bf16 Linears. The encoder, the action squashing and the returned actions
     stay fp32."""
-    if precision == "bf16" and PackedLinear.available():
-        layers = list(policy.net)
-        packed = []
-        for index, layer in enumerate(layers):
-            if isinstance(layer, torch.nn.Linear):
-                relu = index + 1 < len(layers) and isinstance(layers[index + 1], torch.nn.ReLU)
-                packed.append(PackedLinear(layer, batch_size, relu=relu))
-            elif not (isinstance(layer, torch.nn.ReLU) and isinstance(layers[index - 1],
-                                                                       torch.nn.Linear)):
-                packed.append(layer)
-        policy.net = torch.nn.Sequential(*packed)
+    if precision == "bf16" and PackedLinear.available():  # the net: (Linear, ReLU)*n, Linear
+        linears = [layer for layer in policy.net if isinstance(layer, torch.nn.Linear)]
+        policy.net = torch.nn.Sequential(*(
+            PackedLinear(layer, batch_size, relu=index < len(linears) - 1)
+            for index, layer in enumerate(linears)))
         return policy
     dtype = torch.bfloat16 if precision == "bf16" else torch.float32
     for module in policy.net:
