@@ -9,9 +9,9 @@ so both modes step the same episodes; the benchmark checks they give the same re
 (in fp32; with ``--precision bf16`` it reports how far the returns moved).
 
 Reported per mode: episodes/s, env steps/s, and the share of wall time spent in the policy
-(``MLPPolicy.act``, including the observation -> tensor copy) and in the env (``step`` and
-``reset``) and in building envs (the evaluator builds its ``num_envs`` envs per call; the
-one-env loop reuses one, built outside the timing). The rest is the evaluator's own Python and
+(``MLPPolicy.act``; in the one-env loop also the observation -> tensor copy) and in the env
+(``step`` and ``reset``) and in building envs (the evaluator builds its ``num_envs`` envs per
+call; the one-env loop reuses one, built outside the timing). The rest is the evaluator's own Python and
 time the process waits for a core on a shared machine. The speed-up is vectorised / one-env.
 
     python benchmarks/evaluate.py [--envs metaworld:door-open,gym:HalfCheetah-v5]
