@@ -11,8 +11,8 @@ so both modes step the same episodes; the benchmark checks they give the same re
 Reported per mode: episodes/s, env steps/s, and the share of wall time spent in the policy
 (``MLPPolicy.act``; in the one-env loop also the observation -> tensor copy) and in the env
 (``step`` and ``reset``) and in building envs (the evaluator builds its ``num_envs`` envs per
-call; the one-env loop reuses one, built outside the timing). The rest is the evaluator's own Python and
-time the process waits for a core on a shared machine. The speed-up is vectorised / one-env.
+call; the one-env loop reuses one, built outside the timing). The rest is the evaluator's own
+Python and time the process waits for a core on a shared machine. The speed-up is vectorised / one-env.
 
     python benchmarks/evaluate.py [--envs metaworld:door-open,gym:HalfCheetah-v5]
         [--episodes 20] [--num-envs 10] [--hidden 1024,1024,1024] [--threads 1]

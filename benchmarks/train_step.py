@@ -35,6 +35,7 @@ from torch.utils.flop_counter import FlopCounterMode
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from preforl.config import TrainConfig  # noqa: E402
+from preforl.data.rendering import IMAGE_SIZE  # noqa: E402
 from preforl.data.trajectories import Episode, TrajectoryDataset  # noqa: E402
 from preforl.trainer import Trainer, resolve_device  # noqa: E402
 
@@ -45,7 +46,6 @@ PRESETS = {  # the paper's sizes (Tables 10 and 11)
                    operators="action+state", trajectories=100, failures=100),
 }
 IMAGE_PRESET = "metaworld-image"  # Table 11: the metaworld sizes on 84x84 frames
-IMAGE_SIZE = 84
 
 
 def synthetic_dataset(obs_dim: int, act_dim: int, trajectories: int, failures: int,

@@ -110,9 +110,9 @@ def run_episodes(job: EvalJob) -> list[EpisodeRecord]:
 
 def _run_episodes(job: EvalJob) -> list[EpisodeRecord]:
     pending = list(job.seeds)
-    policy = _inference_layout(job.policy.build(), job.precision,
-                               min(job.num_envs, len(pending)))
-    envs = [job.make_env() for _ in range(min(job.num_envs, len(pending)))]
+    env_count = min(job.num_envs, len(pending))
+    policy = _inference_layout(job.policy.build(), job.precision, env_count)
+    envs = [job.make_env() for _ in range(env_count)]
     slots: list[dict[str, Any] | None] = [None] * len(envs)
     observations: list[np.ndarray | None] = [None] * len(envs)
     records: dict[int, EpisodeRecord] = {}

@@ -115,8 +115,7 @@ class Trainer:
         with torch.no_grad(), self._autocast():
             features = torch.cat([encoder(part) for part in chunks]).reshape(*frames.shape[:-3], -1)
         features.requires_grad_()
-        running_stats = {name: value.clone() for name, value in encoder.named_buffers()
-                         if name.endswith(("running_mean", "running_var", "num_batches_tracked"))}
+        after_first_pass = [(buffer, buffer.clone()) for buffer in encoder.buffers()]
         loss, metrics = self.loss(batch, features=features)
         loss.backward()
         gradients = features.grad.reshape(-1, features.shape[-1]).split(chunk)
@@ -124,10 +123,9 @@ class Trainer:
             with self._autocast():
                 encoded = encoder(part)
             encoded.backward(gradient)
-        buffers = dict(encoder.named_buffers())
         with torch.no_grad():
-            for name, value in running_stats.items():  # undo step 3's second update
-                buffers[name].copy_(value)
+            for buffer, saved in after_first_pass:  # undo step 3's second running-stats update
+                buffer.copy_(saved)
         return metrics
 
     def loss(self, batch: PairBatch, features: torch.Tensor | None = None

@@ -60,7 +60,7 @@ from preforl.data.minari_store import (
     success_from_infos,
     write_dataset,
 )
-from preforl.data.rendering import IMAGE_SIZE, RenderedObservation, enable_egl, frame
+from preforl.data.rendering import IMAGE_SIZE, RenderedObservation, enable_egl, frame, frame_space
 from preforl.data.seeds import EVAL_SEED_BASE, seed_block
 from preforl.data.seeds import SEED_BLOCK as SEED_BLOCK  # re-exported: the shared seed ranges
 from preforl.data.seeds import eval_seeds as eval_seeds
@@ -227,8 +227,7 @@ def collect(
     env = make_env(**env_kwargs)
     observation_space = env.observation_space
     if render:
-        image_space = gym.spaces.Box(0, 255, (IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8)
-        observation_space = gym.spaces.Dict({"image": image_space, "state": observation_space})
+        observation_space = gym.spaces.Dict({"image": frame_space(), "state": observation_space})
     policy = ENV_POLICY_MAP[name]()
     records, n_success = [], 0
     try:

@@ -25,6 +25,11 @@ def enable_egl() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
 
 
+def frame_space(height: int = IMAGE_SIZE, width: int = IMAGE_SIZE) -> gym.spaces.Box:
+    """The space of uint8 (H, W, 3) RGB frames."""
+    return gym.spaces.Box(0, 255, (height, width, 3), np.uint8)
+
+
 def frame(env: gym.Env) -> np.ndarray:
     """The env's current RGB frame, uint8 (H, W, 3), top row first."""
     return np.ascontiguousarray(env.render()[::-1])
@@ -35,8 +40,7 @@ class RenderedObservation(gym.ObservationWrapper):
 
     def __init__(self, env: gym.Env) -> None:
         super().__init__(env)
-        height, width = env.unwrapped.height, env.unwrapped.width
-        self.observation_space = gym.spaces.Box(0, 255, (height, width, 3), np.uint8)
+        self.observation_space = frame_space(env.unwrapped.height, env.unwrapped.width)
 
     def observation(self, observation: Any) -> np.ndarray:
         return frame(self.env)
