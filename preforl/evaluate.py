@@ -54,7 +54,7 @@ class EvalJob:
     num_envs: int = 10  # environments stepped in lockstep
     stop_on_success: bool = False  # end an episode at its first success (score is unchanged)
     policy_threads: int = 1  # torch intra-op threads while the job runs (see run_episodes)
-    precision: str = "fp32"  # "bf16": the MLP runs with bf16 weights (see _inference_layout)
+    precision: str = "fp32"  # "bf16": the MLP may run with bf16 weights (see InferenceMLP)
 
 
 class Executor(Protocol):
@@ -145,54 +145,65 @@ def _run_episodes(job: EvalJob) -> list[EpisodeRecord]:
 
 
 def _inference_layout(policy: MLPPolicy, precision: str, batch_size: int) -> MLPPolicy:
-    """The evaluated policy's MLP, laid out for small-batch CPU inference (same values).
-
-    fp32: each Linear weight (out, in) becomes the transposed view of a row-major (in, out)
-    matrix, so ``x @ W.T`` needs no transposed operand, which MKL's small-batch GEMM runs faster
-    (1024x1024 layers, 10 rows, one thread: 2.3 -> 1.4 ms).
-
-    bf16 (a policy trained under bf16 autocast, whose matmuls were computed in bf16): where
-    oneDNN has bf16 kernels, each Linear and the ReLU after it become one ``PackedLinear``
-    (a 1024x3 MLP, 50 rows, one thread: fp32 ~2.2 ms, bf16 ~0.75 ms, bf16 prepacked ~0.5 ms);
-    elsewhere plain bf16 Linears. The encoder, the action squashing and the returned actions
-    stay fp32."""
-    if precision == "bf16" and PackedLinear.available():  # the net: (Linear, ReLU)*n, Linear
-        linears = [layer for layer in policy.net if isinstance(layer, torch.nn.Linear)]
-        policy.net = torch.nn.Sequential(*(
-            PackedLinear(layer, batch_size, relu=index < len(linears) - 1)
-            for index, layer in enumerate(linears)))
-        return policy
-    dtype = torch.bfloat16 if precision == "bf16" else torch.float32
-    for module in policy.net:
-        if isinstance(module, torch.nn.Linear):
-            weight = module.weight.detach().to(dtype).t().contiguous().t()
-            module.weight = torch.nn.Parameter(weight, requires_grad=False)
-            if module.bias is not None:
-                module.bias = torch.nn.Parameter(module.bias.detach().to(dtype), requires_grad=False)
+    """The evaluated policy with its MLP as an ``InferenceMLP`` (same values up to rounding);
+    the encoder, the action squashing and the returned actions stay fp32."""
+    policy.net = InferenceMLP(policy.net, precision, batch_size)
     return policy
 
 
-class PackedLinear(torch.nn.Module):
-    """A bf16 ``Linear`` (and the ReLU after it, with ``relu``) for inference, whose weight
-    oneDNN reorders once, up front, into the blocked layout its matmul kernels read: a plain
-    bf16 weight is reordered on every call, most of a small batch's cost. ``batch_size`` is the
-    row count oneDNN picks the layout for; any other count gives the same results."""
+class InferenceMLP(torch.nn.Module):
+    """``MLPPolicy.net`` ((Linear, ReLU)*n, Linear) for small-batch CPU inference: one kernel
+    call per layer and little else, since at evaluation's batch sizes (10-50 rows) a call's
+    fixed cost is a large part of the MLP's time.
 
-    def __init__(self, linear: torch.nn.Linear, batch_size: int, *, relu: bool) -> None:
+    ``precision="bf16"`` (a policy trained under bf16 autocast, whose matmuls were computed in
+    bf16), where oneDNN has bf16 kernels and the widest layer has at least
+    ``BF16_MIN_WEIGHTS`` weights: every layer is a bf16 oneDNN matmul with the ReLU fused, on
+    a weight reordered once, up front, into the blocked layout the kernel reads (a plain bf16
+    weight is reordered on every call). ``batch_size`` is the row count oneDNN picks that
+    layout for; any other count gives the same results. Otherwise, fp32 ``addmm`` on
+    row-major (in, out) weights, which MKL's small-batch GEMM runs faster than the transposed
+    (out, in) ones, with the ReLU in place. Measured in evaluation (HalfCheetah, one thread;
+    benchmarks/evaluate.py): 1024x3 at 50 rows, bf16 ~0.65 ms a call against fp32 ~2 ms;
+    at 256x3 fp32 is the faster (~0.15 against ~0.35 ms: small bf16 calls cost more than
+    their matmuls), and 512 wide is where they cross."""
+
+    BF16_MIN_WEIGHTS = 512 * 512
+
+    def __init__(self, net: torch.nn.Sequential, precision: str, batch_size: int) -> None:
         super().__init__()
-        weight = linear.weight.detach().to(torch.bfloat16)
-        self.register_buffer("weight", torch.ops.mkldnn._reorder_linear_weight(weight, batch_size))
-        bias = None if linear.bias is None else linear.bias.detach().to(torch.bfloat16)
-        self.register_buffer("bias", bias)
-        self.activation = "relu" if relu else "none"
+        linears = [layer for layer in net if isinstance(layer, torch.nn.Linear)]
+        self.bf16 = (precision == "bf16" and bf16_kernels_available()
+                     and max(layer.weight.numel() for layer in linears) >= self.BF16_MIN_WEIGHTS)
+        self.layers = [self._layer(layer.weight.detach(), layer.bias.detach(), batch_size)
+                       for layer in linears]
 
-    @staticmethod
-    def available() -> bool:
-        return torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    def _layer(self, weight: torch.Tensor, bias: torch.Tensor,
+               batch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.bf16:
+            return (torch.ops.mkldnn._reorder_linear_weight(weight.bfloat16(), batch_size),
+                    bias.bfloat16())
+        return weight.float().t().contiguous(), bias.float()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.ops.mkldnn._linear_pointwise(x, self.weight, self.bias, self.activation,
-                                                  [], "")
+        """(rows, in) -> (rows, out), fp32 in and out."""
+        last = len(self.layers) - 1
+        if self.bf16:
+            x = x.bfloat16()
+            for index, (weight, bias) in enumerate(self.layers):
+                x = torch.ops.mkldnn._linear_pointwise(
+                    x, weight, bias, "relu" if index < last else "none", [], "")
+            return x.float()
+        for index, (weight, bias) in enumerate(self.layers):
+            x = torch.addmm(bias, x, weight)
+            if index < last:
+                x = x.relu_()
+        return x
+
+
+def bf16_kernels_available() -> bool:
+    """Whether this CPU's oneDNN has bf16 matmul kernels (AVX-512 BF16 or AMX)."""
+    return torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
 
 
 def _start(env: gym.Env, seed: int) -> tuple[dict[str, Any], np.ndarray]:

@@ -73,8 +73,6 @@ class MLPPolicy(nn.Module):
 
     def head(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``forward`` after the encoder: (mean, log_std) from states or image features."""
-        if not torch.is_autocast_enabled(features.device.type):  # autocast casts for itself
-            features = features.to(self.net[0].weight.dtype)  # bf16 for bf16 inference weights
         out = self.net(features).float()
         raw_mean = out[..., : self.act_dim]
         mean = self.action_center + self.action_half_range * torch.tanh(raw_mean)

@@ -35,7 +35,8 @@ def toy_dataset():
     return make_toy_dataset()
 
 
-def assert_matches_one_env_loop(make_env, obs_dim, act_dim, seeds, encoder=None, **options):
+def assert_matches_one_env_loop(make_env, obs_dim, act_dim, seeds, encoder=None, hidden=(16,),
+                                **options):
     """Vectorised evaluation of a small random policy (on images with ``encoder``) against one
     env per episode; returns the vectorised records. Batched and single-row float32 matmuls
     round differently, so returns agree closely rather than exactly."""
@@ -44,7 +45,7 @@ def assert_matches_one_env_loop(make_env, obs_dim, act_dim, seeds, encoder=None,
     from preforl.evaluate import EvalJob, PolicySnapshot, evaluate_policy, run_episodes
     from preforl.policy import MLPPolicy
 
-    policy = MLPPolicy(obs_dim, act_dim, (16,), kind="fixed_var", encoder=encoder,
+    policy = MLPPolicy(obs_dim, act_dim, hidden, kind="fixed_var", encoder=encoder,
                        action_low=-torch.ones(act_dim), action_high=torch.ones(act_dim))
     stop = options.pop("stop_on_success", False)
     precision = options.pop("precision", "fp32")

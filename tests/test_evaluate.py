@@ -1,4 +1,5 @@
-"""Evaluation in the training precision: bf16 weights for the MLP, fp32 everywhere else."""
+"""Evaluation in the training precision: bf16 weights for a wide MLP where oneDNN has bf16
+kernels, fp32 everywhere else."""
 
 import gymnasium as gym
 import numpy as np
@@ -6,7 +7,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from preforl.evaluate import EvalJob, PackedLinear, PolicySnapshot, _inference_layout, run_episodes
+from preforl import evaluate
+from preforl.evaluate import EvalJob, PolicySnapshot, _inference_layout, run_episodes
 from preforl.policy import MLPPolicy
 from tests.conftest import assert_matches_one_env_loop
 
@@ -17,19 +19,21 @@ def make_policy(obs_dim=17, act_dim=6):
                      action_low=-2 * torch.ones(act_dim), action_high=torch.ones(act_dim))
 
 
-@pytest.mark.parametrize("prepacked", [True, False], ids=["prepacked", "plain-bf16"])
-def test_bf16_layout_casts_only_the_mlp_and_stays_close_to_fp32(prepacked, monkeypatch):
-    if prepacked and not PackedLinear.available():
-        pytest.skip("this CPU's oneDNN has no bf16 kernels")
-    if not prepacked:  # the layout of CPUs without them
-        monkeypatch.setattr(PackedLinear, "available", staticmethod(lambda: False))
+def needs_bf16_kernels():
+    if not evaluate.bf16_kernels_available():
+        pytest.skip("this CPU's oneDNN has no bf16 kernels (bf16 evaluation runs fp32)")
+
+
+def test_bf16_layout_casts_only_the_mlp_and_stays_close_to_fp32():
+    needs_bf16_kernels()
     snapshot = PolicySnapshot.of(make_policy())
     fp32 = _inference_layout(snapshot.build(), "fp32", 50)
     bf16 = _inference_layout(snapshot.build(), "bf16", 50)
-    layers = [layer for layer in bf16.net if not isinstance(layer, torch.nn.ReLU)]
-    assert len(layers) == 4 and {layer.weight.dtype for layer in layers} == {torch.bfloat16}
-    assert all(layer.weight.dtype == torch.float32 for layer in fp32.net
-               if isinstance(layer, torch.nn.Linear))
+    assert bf16.net.bf16 and not fp32.net.bf16
+    assert {bias.dtype for _, bias in bf16.net.layers} == {torch.bfloat16}
+    assert [weight.shape for weight, _ in fp32.net.layers] == [(17, 1024), (1024, 1024),
+                                                                 (1024, 1024), (1024, 6)]
+    assert {weight.dtype for weight, _ in fp32.net.layers} == {torch.float32}
     assert bf16.action_center.dtype == torch.float32
     obs = torch.randn(50, 17)
     with torch.no_grad():
@@ -42,12 +46,9 @@ def test_bf16_layout_casts_only_the_mlp_and_stays_close_to_fp32(prepacked, monke
 
 
 def test_prepacked_bf16_layers_compute_the_plain_bf16_linears():
-    if not PackedLinear.available():
-        pytest.skip("this CPU's oneDNN has no bf16 kernels (the plain bf16 layout is used)")
+    needs_bf16_kernels()
     policy = make_policy()
     bf16 = _inference_layout(PolicySnapshot.of(policy).build(), "bf16", 50)
-    assert [type(layer) for layer in bf16.net] == [PackedLinear] * 4  # ReLUs fused in
-    assert [layer.activation for layer in bf16.net] == ["relu"] * 3 + ["none"]
     linears = [layer for layer in policy.net if isinstance(layer, torch.nn.Linear)]
     for rows in (1, 7, 50, 64):  # the layout was picked for 50 rows; any count works
         obs = torch.randn(rows, 17)
@@ -60,17 +61,38 @@ def test_prepacked_bf16_layers_compute_the_plain_bf16_linears():
             torch.testing.assert_close(bf16.act(obs), expected, rtol=0, atol=1e-6)
 
 
+@pytest.mark.parametrize("case", ["narrow", "no-bf16-kernels"])
+def test_bf16_evaluation_runs_fp32_where_bf16_is_not_faster(case, monkeypatch):
+    """Below 512x512 weights a layer (or without oneDNN bf16 kernels) bf16 evaluation runs the
+    fp32 layout, whose actions are the float64 reference's."""
+    if case == "narrow":
+        torch.manual_seed(0)
+        policy = MLPPolicy(17, 6, (256, 256, 256), kind="fixed_var",
+                           action_low=-2 * torch.ones(6), action_high=torch.ones(6))
+    else:
+        monkeypatch.setattr(evaluate, "bf16_kernels_available", lambda: False)
+        policy = make_policy()
+    evaluated = _inference_layout(PolicySnapshot.of(policy).build(), "bf16", 50)
+    assert not evaluated.net.bf16
+    obs = torch.randn(50, 17)
+    with torch.no_grad():
+        reference = policy.double().act(obs.double())
+        torch.testing.assert_close(evaluated.act(obs).double(), reference, rtol=0, atol=1e-5)
+
+
 def pendulum():
     return gym.make("Pendulum-v1")
 
 
 def test_bf16_vectorised_evaluation_matches_the_one_env_loop():
+    needs_bf16_kernels()
     records = assert_matches_one_env_loop(pendulum, 3, 1, list(range(1_000_000, 1_000_004)),
-                                          precision="bf16", num_envs=3)
+                                          precision="bf16", num_envs=3, hidden=(512, 512))
     assert all(r.length == 200 for r in records)
 
 
 def test_bf16_evaluation_is_deterministic():
+    needs_bf16_kernels()
     job = EvalJob(pendulum, PolicySnapshot.of(make_policy(3, 1)), (1_000_000, 1_000_001),
                   num_envs=2, precision="bf16")
     first, again = run_episodes(job), run_episodes(job)
