@@ -2,21 +2,28 @@
 one-env loop on the same policy, and the policy's share of evaluation time.
 
 For each environment, the same random-weight policy (the paper's MLP, 1024x1024x1024 by default)
-plays ``--episodes`` episodes twice: with ``evaluate_policy(num_envs=N)`` (one batched policy
-call per step for N envs), and with a plain one-env loop (reset, then ``policy.act`` on one
-observation and ``env.step`` until the episode ends). Episodes are full length (no early stop),
-so both modes step the same episodes; the benchmark checks they give the same returns
-(in fp32; with ``--precision bf16`` it reports how far the returns moved).
+plays ``--episodes`` episodes three times: with a plain one-env loop (reset, then ``policy.act``
+on one observation and ``env.step`` until the episode ends), and twice with
+``evaluate_policy(num_envs=N)`` (one batched policy call per step for N envs): first building
+its envs, then on the envs the evaluator kept from that call ("reused envs", as in a trial's
+later evaluations). Episodes are full length (no early stop), so all modes step the same
+episodes; the benchmark checks that reused envs give the same returns as new ones, and the one-env
+loop the same as the vectorised one (in fp32; with ``--precision bf16`` it reports how far the
+returns moved).
 
 Reported per mode: episodes/s, env steps/s, and the share of wall time spent in the policy
 (``MLPPolicy.act``; in the one-env loop also the observation -> tensor copy) and in the env
-(``step`` and ``reset``) and in building envs (the evaluator builds its ``num_envs`` envs per
-call; the one-env loop reuses one, built outside the timing). The rest is the evaluator's own
-Python and time the process waits for a core on a shared machine. The speed-up is vectorised / one-env.
+(``step`` and ``reset``) and in building envs (the one-env loop reuses one, built outside the
+timing). The rest is the evaluator's own Python and time the process waits for a core on a
+shared machine. The speed-ups are against the one-env loop.
+
+``--profile SUITE:PROFILE`` (e.g. ``sparse-mujoco:quick``) takes the episodes, MLP and precision
+of that suite's profile and its lockstep env count (``eval_envs``, at most one per episode), so
+the figures are those of the suite's own evaluation; flags given as well override it.
 
     python benchmarks/evaluate.py [--envs metaworld:door-open,gym:HalfCheetah-v5]
-        [--episodes 20] [--num-envs 10] [--hidden 1024,1024,1024] [--threads 1]
-        [--precision fp32|bf16] [--json]
+        [--profile SUITE:PROFILE] [--episodes 20] [--num-envs 10] [--hidden 1024,1024,1024]
+        [--threads 1] [--precision fp32|bf16] [--json]
 """
 
 from __future__ import annotations
@@ -35,7 +42,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from preforl.evaluate import evaluate_policy  # noqa: E402
+from preforl.evaluate import close_idle_envs, evaluate_policy  # noqa: E402
 from preforl.policy import MLPPolicy  # noqa: E402
 
 TIMERS = {"policy": 0.0, "env": 0.0, "make": 0.0}
@@ -123,7 +130,8 @@ def bench(name: str, episodes: int, num_envs: int, hidden: tuple[int, ...], prec
                               "hidden": list(hidden), "threads": torch.get_num_threads(),
                               "precision": precision}
     modes = {}
-    for mode in ("one_env", "vectorised"):
+    close_idle_envs()
+    for mode in ("one_env", "vectorised", "vectorised_reused"):
         TIMERS.update(policy=0.0, env=0.0, make=0.0)
         start = time.perf_counter()
         if mode == "one_env":
@@ -143,6 +151,8 @@ def bench(name: str, episodes: int, num_envs: int, hidden: tuple[int, ...], prec
                        "env_share": TIMERS["env"] / wall, "make_share": TIMERS["make"] / wall,
                        "returns": returns}
     probe.close()
+    close_idle_envs()
+    assert modes["vectorised_reused"]["returns"] == modes["vectorised"]["returns"]
     if precision == "fp32":  # the same episodes (batched matmuls round differently)
         np.testing.assert_allclose(modes["vectorised"]["returns"], modes["one_env"]["returns"],
                                    rtol=1e-3, atol=1e-3)
@@ -151,36 +161,67 @@ def bench(name: str, episodes: int, num_envs: int, hidden: tuple[int, ...], prec
     for mode in modes.values():
         del mode["returns"]
     result.update(modes)
-    result["speedup"] = modes["vectorised"]["episodes_per_s"] / modes["one_env"]["episodes_per_s"]
+    for mode in ("vectorised", "vectorised_reused"):
+        result[mode]["speedup"] = modes[mode]["episodes_per_s"] / modes["one_env"]["episodes_per_s"]
     return result
+
+
+def profile_defaults(name: str) -> dict[str, Any]:
+    """Episodes, lockstep envs, MLP and precision of ``SUITE:PROFILE``'s evaluation."""
+    from preforl.errors import SuiteError
+    from preforl.suites import get_suite
+
+    suite_name, _, profile = name.partition(":")
+    try:
+        suite = get_suite(suite_name)
+        config = suite.config(profile or "quick")
+    except SuiteError as error:
+        raise SystemExit(f"--profile: {error}") from None
+    return {"episodes": config.eval_episodes, "hidden": config.hidden,
+            "precision": config.precision,
+            "num_envs": min(suite.eval_envs, config.eval_episodes)}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", default="metaworld:door-open,gym:HalfCheetah-v5",
                         help="comma-separated metaworld:TASK, maze2d:TASK or gym:ENV_ID")
-    parser.add_argument("--episodes", type=int, default=20)
-    parser.add_argument("--num-envs", type=int, default=10)
+    parser.add_argument("--profile", metavar="SUITE:PROFILE",
+                        help="defaults from that suite's profile, e.g. sparse-mujoco:quick")
+    parser.add_argument("--episodes", type=int, help="default 20")
+    parser.add_argument("--num-envs", type=int, help="default 10")
     parser.add_argument("--hidden", type=lambda s: tuple(int(h) for h in s.split(",")),
-                        default=(1024, 1024, 1024))
+                        help="default 1024,1024,1024")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads of the one-env loop (the evaluator's default is 1)")
-    parser.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
-                        help="the vectorised evaluator's MLP precision (the one-env loop: fp32)")
+    parser.add_argument("--precision", choices=("fp32", "bf16"),
+                        help="the vectorised evaluator's MLP precision (the one-env loop: fp32; "
+                             "default fp32)")
     parser.add_argument("--json", action="store_true", help="one JSON object on the last line")
     args = parser.parse_args()
+    defaults = profile_defaults(args.profile) if args.profile else {
+        "episodes": 20, "num_envs": 10, "hidden": (1024, 1024, 1024), "precision": "fp32"}
+    for name, value in defaults.items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
     torch.set_num_threads(args.threads)
+    if args.profile:
+        print(f"{args.profile}: {args.episodes} episodes, {args.num_envs} envs, MLP "
+              f"{'x'.join(map(str, args.hidden))}, {args.precision}")
     results = []
     for name in args.envs.split(","):
         result = bench(name, args.episodes, args.num_envs, args.hidden, args.precision)
         results.append(result)
-        one, vec = result["one_env"], result["vectorised"]
+        one, vec, reused = (result[mode] for mode in ("one_env", "vectorised",
+                                                      "vectorised_reused"))
         print(f"{name}: one-env {one['episodes_per_s']:.2f} ep/s (policy "
               f"{100 * one['policy_share']:.0f}%, env {100 * one['env_share']:.0f}%) | "
               f"vectorised x{args.num_envs} {vec['episodes_per_s']:.2f} ep/s (policy "
               f"{100 * vec['policy_share']:.0f}%, env {100 * vec['env_share']:.0f}%, env build "
-              f"{100 * vec['make_share']:.0f}%) | "
-              f"speed-up {result['speedup']:.2f}x | max |Δ return| {result['max_return_change']:.3g}")
+              f"{100 * vec['make_share']:.0f}%), {vec['speedup']:.2f}x | reused envs "
+              f"{reused['episodes_per_s']:.2f} ep/s (policy {100 * reused['policy_share']:.0f}%, "
+              f"env {100 * reused['env_share']:.0f}%), {reused['speedup']:.2f}x | "
+              f"max |Δ return| {result['max_return_change']:.3g}")
     if args.json:
         print(json.dumps(results))
 

@@ -8,6 +8,9 @@ here runs jobs in-process; the sweep service's Ray executor runs them as Ray tas
 
 from __future__ import annotations
 
+import atexit
+import pickle
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -112,7 +115,9 @@ def _run_episodes(job: EvalJob) -> list[EpisodeRecord]:
     pending = list(job.seeds)
     env_count = min(job.num_envs, len(pending))
     policy = _inference_layout(job.policy.build(), job.precision, env_count)
-    envs = [job.make_env() for _ in range(env_count)]
+    key, pooled = _borrow_envs(job.make_env, env_count)
+    envs = pooled[:env_count]
+    finished = False
     slots: list[dict[str, Any] | None] = [None] * len(envs)
     observations: list[np.ndarray | None] = [None] * len(envs)
     records: dict[int, EpisodeRecord] = {}
@@ -138,10 +143,54 @@ def _run_episodes(job: EvalJob) -> list[EpisodeRecord]:
                                                           slot["success"], slot["length"])
                     slots[i], observations[i] = (_start(envs[i], pending.pop(0)) if pending
                                                  else (None, None))
+        finished = True
     finally:
-        for env in envs:
-            env.close()
+        if finished and key is not None:
+            _keep_idle(key, pooled)
+        else:  # a failed job's envs may be mid-episode or broken
+            _close(pooled)
     return sorted(records.values(), key=lambda record: order[record.seed])
+
+
+# Envs kept between evaluation jobs in this process, by factory, most recent last: a trial
+# evaluates every eval_every steps and a Ray worker runs one job after another, and building
+# the envs is much of a short evaluation (benchmarks/evaluate.py: Maze2D x25 ~50%, Hopper x50
+# ~10%; a MetaWorld env takes ~0.16 s). Every episode starts with reset(seed=...), so a reused
+# env plays the episode a new one would (tests/test_evaluate.py). The pool holds the envs of
+# ``POOLED_FACTORIES`` factories at most (a few hundred MiB for 25 Maze2D or 10 MetaWorld envs).
+_IDLE_ENVS: OrderedDict[bytes, list[gym.Env]] = OrderedDict()
+POOLED_FACTORIES = 2
+
+
+def _borrow_envs(make_env: Callable[[], gym.Env], count: int) -> tuple[bytes | None, list[gym.Env]]:
+    """(pool key, at least ``count`` envs): this factory's idle envs, and new ones if short.
+    The key is the factory's pickle; one that does not pickle is not pooled (key None)."""
+    try:
+        key = pickle.dumps(make_env)
+    except (pickle.PicklingError, AttributeError, TypeError):
+        key = None
+    envs = _IDLE_ENVS.pop(key, []) if key is not None else []
+    return key, envs + [make_env() for _ in range(count - len(envs))]
+
+
+def _keep_idle(key: bytes, envs: list[gym.Env]) -> None:
+    _IDLE_ENVS[key] = envs
+    while len(_IDLE_ENVS) > POOLED_FACTORIES:
+        _close(_IDLE_ENVS.popitem(last=False)[1])
+
+
+def close_idle_envs() -> None:
+    """Closes the envs kept between jobs (also done at exit)."""
+    while _IDLE_ENVS:
+        _close(_IDLE_ENVS.popitem()[1])
+
+
+atexit.register(close_idle_envs)
+
+
+def _close(envs: list[gym.Env]) -> None:
+    for env in envs:
+        env.close()
 
 
 def _inference_layout(policy: MLPPolicy, precision: str, batch_size: int) -> MLPPolicy:

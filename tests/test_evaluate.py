@@ -1,5 +1,8 @@
-"""Evaluation in the training precision: bf16 weights for a wide MLP where oneDNN has bf16
-kernels, fp32 everywhere else."""
+"""Evaluation in the training precision (bf16 weights for a wide MLP where oneDNN has bf16
+kernels, fp32 everywhere else) and the envs kept between evaluation jobs."""
+
+import functools
+import pickle
 
 import gymnasium as gym
 import numpy as np
@@ -98,3 +101,95 @@ def test_bf16_evaluation_is_deterministic():
     first, again = run_episodes(job), run_episodes(job)
     assert [r.episode_return for r in first] == [r.episode_return for r in again]
     assert np.isfinite([r.episode_return for r in first]).all()
+
+
+BUILT: list[str] = []  # the envs short_episodes built, by name
+
+
+def short_episodes(name: str, steps: int = 40) -> gym.Env:
+    """The env ``name`` (one of each suite's kind) cut to ``steps``, so that a reused env was
+    left mid-episode by its last job."""
+    from preforl.data import d4rl, maze2d, metaworld
+
+    BUILT.append(name)
+    if name == "metaworld":
+        env = metaworld.make_env("door-open")
+    elif name == "maze2d":
+        env = maze2d.make_eval_env("umaze")
+    else:
+        env = d4rl.make_env(gym.spec(name).to_json())
+    return gym.wrappers.TimeLimit(env, steps)
+
+
+def small_policy(env: gym.Env) -> PolicySnapshot:
+    torch.manual_seed(0)
+    space = env.action_space
+    return PolicySnapshot.of(MLPPolicy(env.observation_space.shape[0], space.shape[0], (64, 64),
+                                       kind="fixed_var", action_low=torch.as_tensor(space.low),
+                                       action_high=torch.as_tensor(space.high)))
+
+
+@pytest.mark.parametrize("name", ["Pendulum-v1", "HalfCheetah-v5", "AdroitHandDoor-v1",
+                                  "AntMaze_UMaze-v4", "maze2d", "metaworld"])
+def test_reused_envs_play_the_episodes_new_envs_play(name):
+    evaluate.close_idle_envs()
+    make_env = functools.partial(short_episodes, name)
+    probe = make_env()
+    policy = small_policy(probe)
+    probe.close()
+    BUILT.clear()
+    first = EvalJob(make_env, policy, (11, 12, 13), num_envs=2)
+    second = EvalJob(make_env, policy, (21, 22, 23, 24, 25), num_envs=3)
+    run_episodes(first)
+    reused = run_episodes(second)  # two envs from the first job, one new
+    assert BUILT == [name] * 3
+    evaluate.close_idle_envs()
+    fresh = run_episodes(second)
+    assert BUILT == [name] * 6
+    assert reused == fresh  # the same returns, lengths and successes, bit for bit
+    assert {r.length for r in fresh} == {40}
+    evaluate.close_idle_envs()
+
+
+class Broken(gym.Wrapper):
+    """Pendulum whose third step fails; records whether it was closed."""
+
+    closed: list[bool] = []
+
+    def step(self, action):
+        self.steps = getattr(self, "steps", 0) + 1
+        if self.steps == 3:
+            raise RuntimeError("the simulator diverged")
+        return self.env.step(action)
+
+    def close(self):
+        Broken.closed.append(True)
+        super().close()
+
+
+def broken_pendulum():
+    return Broken(gym.make("Pendulum-v1"))
+
+
+def test_a_failed_job_closes_its_envs_and_pools_none():
+    evaluate.close_idle_envs()
+    Broken.closed.clear()
+    job = EvalJob(broken_pendulum, PolicySnapshot.of(make_policy(3, 1)), (1, 2), num_envs=2)
+    with pytest.raises(RuntimeError, match="diverged"):
+        run_episodes(job)
+    assert Broken.closed == [True, True] and not evaluate._IDLE_ENVS
+
+
+def test_the_pool_keeps_the_most_recent_factories_and_skips_unpicklable_ones():
+    evaluate.close_idle_envs()
+    policy = PolicySnapshot.of(make_policy(3, 1))
+    factories = [functools.partial(short_episodes, "Pendulum-v1", steps) for steps in (5, 6, 7)]
+    for make_env in factories:
+        run_episodes(EvalJob(make_env, policy, (1,), num_envs=1))
+    kept = [pickle.loads(key) for key in evaluate._IDLE_ENVS]
+    assert [f.args for f in kept] == [f.args for f in factories[-evaluate.POOLED_FACTORIES:]]
+    local = lambda: gym.make("Pendulum-v1")  # noqa: E731  (a lambda does not pickle)
+    records = run_episodes(EvalJob(local, policy, (1,), num_envs=1))
+    assert records[0].length == 200 and len(evaluate._IDLE_ENVS) == evaluate.POOLED_FACTORIES
+    evaluate.close_idle_envs()
+    assert not evaluate._IDLE_ENVS
