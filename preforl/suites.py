@@ -43,8 +43,9 @@ class Suite:
     score: Callable[[str, Sequence[EpisodeRecord]], dict[str, float]]  # (task, episodes)
     stop_on_success: bool = False  # episodes may end at first success without changing score
     # Environments an evaluation job steps in lockstep, one batched policy call per step for
-    # all: more make each episode's share of the policy cheaper, but every env is built anew
-    # per evaluation (benchmarks/evaluate.py; the measured choices are in the README).
+    # all: more make each episode's share of the policy cheaper, but take longer to build for
+    # a process's first evaluation (benchmarks/evaluate.py; the measured choices are in the
+    # README).
     eval_envs: int = 10
     collect: Callable[..., str] | None = None  # generates the dataset (generated suites only)
     # algo=cpl's dataset where it differs from load_dataset's (maze2d: relabelled failures, D-)

@@ -163,8 +163,6 @@ def make_eval_env(task: str, max_episode_steps: int | None = None) -> gym.Env:
     return GoalCounting(env, START_CELLS[task])
 
 
-
-
 # --- data generation -------------------------------------------------------------------------
 
 def dataset_id(task: str, episodes: int = DEFAULT_GOALS, seed: int = 0, noise: float = NOISE) -> str:
