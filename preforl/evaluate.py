@@ -203,51 +203,87 @@ def _inference_layout(policy: MLPPolicy, precision: str, batch_size: int) -> MLP
 class InferenceMLP(torch.nn.Module):
     """``MLPPolicy.net`` ((Linear, ReLU)*n, Linear) for small-batch CPU inference: one kernel
     call per layer and little else, since at evaluation's batch sizes (10-50 rows) a call's
-    fixed cost is a large part of the MLP's time.
+    fixed cost is a large part of the MLP's time. A layer of at least ``WIDE`` weights gets its
+    weight reordered once, up front, into the blocked layout its GEMM kernel reads (a plain
+    weight is repacked on every call); ``batch_size`` is the row count the layout is picked for,
+    any other count gives the same results.
 
     ``precision="bf16"`` (a policy trained under bf16 autocast, whose matmuls were computed in
-    bf16), where oneDNN has bf16 kernels and the widest layer has at least
-    ``BF16_MIN_WEIGHTS`` weights: every layer is a bf16 oneDNN matmul with the ReLU fused, on
-    a weight reordered once, up front, into the blocked layout the kernel reads (a plain bf16
-    weight is reordered on every call). ``batch_size`` is the row count oneDNN picks that
-    layout for; any other count gives the same results. Otherwise, fp32 ``addmm`` on
-    row-major (in, out) weights, which MKL's small-batch GEMM runs faster than the transposed
-    (out, in) ones, with the ReLU in place. Measured in evaluation (HalfCheetah, one thread;
-    benchmarks/evaluate.py): 1024x3 at 50 rows, bf16 ~0.65 ms a call against fp32 ~2 ms;
-    at 256x3 fp32 is the faster (~0.15 against ~0.35 ms: small bf16 calls cost more than
-    their matmuls), and 512 wide is where they cross."""
+    bf16), where oneDNN has bf16 kernels and the widest layer has at least ``WIDE`` weights:
+    every layer is a prepacked bf16 oneDNN matmul with the ReLU fused. Otherwise fp32: MKL's
+    prepacked GEMM for wide layers, ``addmm`` on row-major (in, out) weights for the others
+    (faster than on transposed (out, in) ones), the ReLU in place.
 
-    BF16_MIN_WEIGHTS = 512 * 512
+    Measured (benchmarks/evaluate.py and in HalfCheetah's evaluation, one thread): 1024x3 at 50
+    rows, bf16 ~0.65 ms a call, fp32 ~1.5 ms prepacked (~1.9 ms not); at 256x3 fp32 ~0.15 ms
+    against bf16 ~0.35 ms (small bf16 calls cost more than their matmuls); 512 wide is where
+    they cross, and where MKL's prepacking starts to pay."""
+
+    WIDE = 512 * 512
 
     def __init__(self, net: torch.nn.Sequential, precision: str, batch_size: int) -> None:
         super().__init__()
         linears = [layer for layer in net if isinstance(layer, torch.nn.Linear)]
         self.bf16 = (precision == "bf16" and bf16_kernels_available()
-                     and max(layer.weight.numel() for layer in linears) >= self.BF16_MIN_WEIGHTS)
-        self.layers = [self._layer(layer.weight.detach(), layer.bias.detach(), batch_size)
-                       for layer in linears]
+                     and max(layer.weight.numel() for layer in linears) >= self.WIDE)
+        last = len(linears) - 1
+        self.layers = [self._layer(layer.weight.detach().float(), layer.bias.detach().float(),
+                                   batch_size, relu=index < last)
+                       for index, layer in enumerate(linears)]
 
-    def _layer(self, weight: torch.Tensor, bias: torch.Tensor,
-               batch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def _layer(self, weight: torch.Tensor, bias: torch.Tensor, batch_size: int,
+               relu: bool) -> Callable[[torch.Tensor], torch.Tensor]:
         if self.bf16:
-            return (torch.ops.mkldnn._reorder_linear_weight(weight.bfloat16(), batch_size),
-                    bias.bfloat16())
-        return weight.float().t().contiguous(), bias.float()
+            return PackedBf16Layer(weight, bias, batch_size, relu)
+        if weight.numel() >= self.WIDE and torch.backends.mkl.is_available():
+            return PackedFp32Layer(weight, bias, batch_size, relu)
+        return RowMajorLayer(weight, bias, relu)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(rows, in) -> (rows, out), fp32 in and out."""
-        last = len(self.layers) - 1
         if self.bf16:
             x = x.bfloat16()
-            for index, (weight, bias) in enumerate(self.layers):
-                x = torch.ops.mkldnn._linear_pointwise(
-                    x, weight, bias, "relu" if index < last else "none", [], "")
-            return x.float()
-        for index, (weight, bias) in enumerate(self.layers):
-            x = torch.addmm(bias, x, weight)
-            if index < last:
-                x = x.relu_()
-        return x
+        for layer in self.layers:
+            x = layer(x)
+        return x.float()
+
+
+class PackedBf16Layer:
+    """Linear (+ ReLU) as oneDNN's bf16 matmul on a prepacked weight, the ReLU fused."""
+
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor, batch_size: int,
+                 relu: bool) -> None:
+        self.weight = torch.ops.mkldnn._reorder_linear_weight(weight.bfloat16(), batch_size)
+        self.bias = bias.bfloat16()
+        self.activation = "relu" if relu else "none"
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.ops.mkldnn._linear_pointwise(x, self.weight, self.bias, self.activation,
+                                                  [], "")
+
+
+class PackedFp32Layer:
+    """Linear (+ ReLU) as MKL's fp32 GEMM on a prepacked weight."""
+
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor, batch_size: int,
+                 relu: bool) -> None:
+        self.packed = torch.ops.mkl._mkl_reorder_linear_weight(weight, batch_size)
+        self.weight, self.bias, self.batch_size, self.relu = weight, bias, batch_size, relu
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        x = torch.ops.mkl._mkl_linear(x, self.packed, self.weight, self.bias, self.batch_size)
+        return x.relu_() if self.relu else x
+
+
+class RowMajorLayer:
+    """Linear (+ ReLU) as ``addmm`` on the weight stored row-major as (in, out)."""
+
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor, relu: bool) -> None:
+        self.weight, self.bias, self.relu = weight.t().contiguous(), bias, relu
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        x = torch.addmm(self.bias, x, self.weight)
+        return x.relu_() if self.relu else x
 
 
 def bf16_kernels_available() -> bool:

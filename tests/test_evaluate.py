@@ -11,7 +11,15 @@ import torch
 import torch.nn.functional as F
 
 from preforl import evaluate
-from preforl.evaluate import EvalJob, PolicySnapshot, _inference_layout, run_episodes
+from preforl.evaluate import (
+    EvalJob,
+    PackedBf16Layer,
+    PackedFp32Layer,
+    PolicySnapshot,
+    RowMajorLayer,
+    _inference_layout,
+    run_episodes,
+)
 from preforl.policy import MLPPolicy
 from tests.conftest import assert_matches_one_env_loop
 
@@ -33,10 +41,11 @@ def test_bf16_layout_casts_only_the_mlp_and_stays_close_to_fp32():
     fp32 = _inference_layout(snapshot.build(), "fp32", 50)
     bf16 = _inference_layout(snapshot.build(), "bf16", 50)
     assert bf16.net.bf16 and not fp32.net.bf16
-    assert {bias.dtype for _, bias in bf16.net.layers} == {torch.bfloat16}
-    assert [weight.shape for weight, _ in fp32.net.layers] == [(17, 1024), (1024, 1024),
-                                                                 (1024, 1024), (1024, 6)]
-    assert {weight.dtype for weight, _ in fp32.net.layers} == {torch.float32}
+    assert all(isinstance(layer, PackedBf16Layer) for layer in bf16.net.layers)
+    assert [layer.activation for layer in bf16.net.layers] == ["relu"] * 3 + ["none"]
+    wide = PackedFp32Layer if torch.backends.mkl.is_available() else RowMajorLayer
+    assert [type(layer) for layer in fp32.net.layers] == [RowMajorLayer, wide, wide,
+                                                          RowMajorLayer]
     assert bf16.action_center.dtype == torch.float32
     obs = torch.randn(50, 17)
     with torch.no_grad():
@@ -62,6 +71,21 @@ def test_prepacked_bf16_layers_compute_the_plain_bf16_linears():
                 x = torch.relu(x) if index < len(linears) - 1 else x
             expected = policy.action_center + policy.action_half_range * torch.tanh(x.float())
             torch.testing.assert_close(bf16.act(obs), expected, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("layer_kind", [PackedFp32Layer, RowMajorLayer])
+def test_fp32_layers_compute_the_linear_at_any_row_count(layer_kind):
+    if layer_kind is PackedFp32Layer and not torch.backends.mkl.is_available():
+        pytest.skip("no MKL in this torch build (wide fp32 layers are row-major)")
+    torch.manual_seed(0)
+    linear = torch.nn.Linear(1024, 512)
+    weight, bias = linear.weight.detach(), linear.bias.detach()
+    layer = (layer_kind(weight, bias, 50, relu=True) if layer_kind is PackedFp32Layer
+             else layer_kind(weight, bias, relu=True))
+    for rows in (1, 7, 50, 64):  # a packed layout was picked for 50 rows
+        x = torch.randn(rows, 1024)
+        expected = torch.relu(F.linear(x.double(), weight.double(), bias.double()))
+        torch.testing.assert_close(layer(x).double(), expected, rtol=0, atol=1e-5)
 
 
 @pytest.mark.parametrize("case", ["narrow", "no-bf16-kernels"])
