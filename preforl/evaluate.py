@@ -3,7 +3,8 @@ batched policy call per step, behind an executor protocol so episodes can be fan
 
 An ``EvalJob`` is plain data (a picklable env factory, the policy's weights, the episode
 seeds), so any executor that can ship a function and its argument can run it: the local one
-here runs jobs in-process; the sweep service's Ray executor runs them as Ray tasks.
+here runs jobs in-process; the sweep service's Ray executor runs them as Ray tasks. A process
+keeps the envs of its last jobs for the next ones (``_IDLE_ENVS``).
 """
 
 from __future__ import annotations
@@ -170,7 +171,13 @@ def _borrow_envs(make_env: Callable[[], gym.Env], count: int) -> tuple[bytes | N
     except (pickle.PicklingError, AttributeError, TypeError):
         key = None
     envs = _IDLE_ENVS.pop(key, []) if key is not None else []
-    return key, envs + [make_env() for _ in range(count - len(envs))]
+    try:
+        while len(envs) < count:
+            envs.append(make_env())
+    except BaseException:
+        _close(envs)
+        raise
+    return key, envs
 
 
 def _keep_idle(key: bytes, envs: list[gym.Env]) -> None:

@@ -204,6 +204,27 @@ def test_a_failed_job_closes_its_envs_and_pools_none():
     assert Broken.closed == [True, True] and not evaluate._IDLE_ENVS
 
 
+FACTORY_CALLS: list[int] = []
+
+
+def pendulum_then_failure():
+    """Builds a Pendulum, then fails on the next build."""
+    FACTORY_CALLS.append(1)
+    if len(FACTORY_CALLS) == 2:
+        raise RuntimeError("no licence for a second simulator")
+    return Broken(gym.make("Pendulum-v1"))
+
+
+def test_a_factory_failing_mid_build_closes_the_envs_it_built():
+    evaluate.close_idle_envs()
+    Broken.closed.clear()
+    FACTORY_CALLS.clear()
+    job = EvalJob(pendulum_then_failure, PolicySnapshot.of(make_policy(3, 1)), (1, 2), num_envs=2)
+    with pytest.raises(RuntimeError, match="licence"):
+        run_episodes(job)
+    assert Broken.closed == [True] and not evaluate._IDLE_ENVS
+
+
 def test_the_pool_keeps_the_most_recent_factories_and_skips_unpicklable_ones():
     evaluate.close_idle_envs()
     policy = PolicySnapshot.of(make_policy(3, 1))
