@@ -158,7 +158,8 @@ def _run_episodes(job: EvalJob) -> list[EpisodeRecord]:
 # the envs is much of a short evaluation (benchmarks/evaluate.py: Maze2D x25 ~50%, Hopper x50
 # ~10%; a MetaWorld env takes ~0.16 s). Every episode starts with reset(seed=...), so a reused
 # env plays the episode a new one would (tests/test_evaluate.py). The pool holds the envs of
-# ``POOLED_FACTORIES`` factories at most (a few hundred MiB for 25 Maze2D or 10 MetaWorld envs).
+# ``POOLED_FACTORIES`` factories at most (a few hundred MiB for 25 Maze2D or 10 MetaWorld envs);
+# envs that render (image observations, where rendering is most of the time anyway) are not kept.
 _IDLE_ENVS: OrderedDict[bytes, list[gym.Env]] = OrderedDict()
 POOLED_FACTORIES = 2
 
@@ -181,6 +182,9 @@ def _borrow_envs(make_env: Callable[[], gym.Env], count: int) -> tuple[bytes | N
 
 
 def _keep_idle(key: bytes, envs: list[gym.Env]) -> None:
+    if any(env.render_mode is not None for env in envs):
+        _close(envs)  # their GL contexts would outlive MuJoCo's EGL, shut down at exit before us
+        return
     _IDLE_ENVS[key] = envs
     while len(_IDLE_ENVS) > POOLED_FACTORIES:
         _close(_IDLE_ENVS.popitem(last=False)[1])

@@ -175,20 +175,24 @@ def test_reused_envs_play_the_episodes_new_envs_play(name):
     evaluate.close_idle_envs()
 
 
-class Broken(gym.Wrapper):
-    """Pendulum whose third step fails; records whether it was closed."""
+class Recorded(gym.Wrapper):
+    """Records each close in ``Recorded.closed``."""
 
     closed: list[bool] = []
+
+    def close(self):
+        Recorded.closed.append(True)
+        super().close()
+
+
+class Broken(Recorded):
+    """An env whose third step fails."""
 
     def step(self, action):
         self.steps = getattr(self, "steps", 0) + 1
         if self.steps == 3:
             raise RuntimeError("the simulator diverged")
         return self.env.step(action)
-
-    def close(self):
-        Broken.closed.append(True)
-        super().close()
 
 
 def broken_pendulum():
@@ -197,11 +201,11 @@ def broken_pendulum():
 
 def test_a_failed_job_closes_its_envs_and_pools_none():
     evaluate.close_idle_envs()
-    Broken.closed.clear()
+    Recorded.closed.clear()
     job = EvalJob(broken_pendulum, PolicySnapshot.of(make_policy(3, 1)), (1, 2), num_envs=2)
     with pytest.raises(RuntimeError, match="diverged"):
         run_episodes(job)
-    assert Broken.closed == [True, True] and not evaluate._IDLE_ENVS
+    assert Recorded.closed == [True, True] and not evaluate._IDLE_ENVS
 
 
 FACTORY_CALLS: list[int] = []
@@ -217,12 +221,30 @@ def pendulum_then_failure():
 
 def test_a_factory_failing_mid_build_closes_the_envs_it_built():
     evaluate.close_idle_envs()
-    Broken.closed.clear()
+    Recorded.closed.clear()
     FACTORY_CALLS.clear()
     job = EvalJob(pendulum_then_failure, PolicySnapshot.of(make_policy(3, 1)), (1, 2), num_envs=2)
     with pytest.raises(RuntimeError, match="licence"):
         run_episodes(job)
-    assert Broken.closed == [True] and not evaluate._IDLE_ENVS
+    assert Recorded.closed == [True] and not evaluate._IDLE_ENVS
+
+
+class Rendering(Recorded):
+    """An env that renders frames (as image observations do)."""
+
+    render_mode = "rgb_array"
+
+
+def rendering_pendulum():
+    return Rendering(gym.make("Pendulum-v1"))
+
+
+def test_envs_that_render_are_closed_not_kept():
+    evaluate.close_idle_envs()
+    Recorded.closed.clear()
+    job = EvalJob(rendering_pendulum, PolicySnapshot.of(make_policy(3, 1)), (1,), num_envs=1)
+    assert run_episodes(job)[0].length == 200
+    assert Recorded.closed == [True] and not evaluate._IDLE_ENVS
 
 
 def test_the_pool_keeps_the_most_recent_factories_and_skips_unpicklable_ones():
