@@ -127,6 +127,15 @@ def test_bf16_evaluation_is_deterministic():
     assert np.isfinite([r.episode_return for r in first]).all()
 
 
+@pytest.fixture
+def empty_pool():
+    """No envs kept from earlier jobs, none recorded as closed; the pool emptied afterwards."""
+    evaluate.close_idle_envs()
+    Recorded.closed.clear()
+    yield
+    evaluate.close_idle_envs()
+
+
 BUILT: list[str] = []  # the envs short_episodes built, by name
 
 
@@ -155,8 +164,7 @@ def small_policy(env: gym.Env) -> PolicySnapshot:
 
 @pytest.mark.parametrize("name", ["Pendulum-v1", "HalfCheetah-v5", "AdroitHandDoor-v1",
                                   "AntMaze_UMaze-v4", "maze2d", "metaworld"])
-def test_reused_envs_play_the_episodes_new_envs_play(name):
-    evaluate.close_idle_envs()
+def test_reused_envs_play_the_episodes_new_envs_play(name, empty_pool):
     make_env = functools.partial(short_episodes, name)
     probe = make_env()
     policy = small_policy(probe)
@@ -172,7 +180,6 @@ def test_reused_envs_play_the_episodes_new_envs_play(name):
     assert BUILT == [name] * 6
     assert reused == fresh  # the same returns, lengths and successes, bit for bit
     assert {r.length for r in fresh} == {40}
-    evaluate.close_idle_envs()
 
 
 class Recorded(gym.Wrapper):
@@ -199,9 +206,7 @@ def broken_pendulum():
     return Broken(gym.make("Pendulum-v1"))
 
 
-def test_a_failed_job_closes_its_envs_and_pools_none():
-    evaluate.close_idle_envs()
-    Recorded.closed.clear()
+def test_a_failed_job_closes_its_envs_and_pools_none(empty_pool):
     job = EvalJob(broken_pendulum, PolicySnapshot.of(make_policy(3, 1)), (1, 2), num_envs=2)
     with pytest.raises(RuntimeError, match="diverged"):
         run_episodes(job)
@@ -219,9 +224,7 @@ def pendulum_then_failure():
     return Broken(gym.make("Pendulum-v1"))
 
 
-def test_a_factory_failing_mid_build_closes_the_envs_it_built():
-    evaluate.close_idle_envs()
-    Recorded.closed.clear()
+def test_a_factory_failing_mid_build_closes_the_envs_it_built(empty_pool):
     FACTORY_CALLS.clear()
     job = EvalJob(pendulum_then_failure, PolicySnapshot.of(make_policy(3, 1)), (1, 2), num_envs=2)
     with pytest.raises(RuntimeError, match="licence"):
@@ -239,16 +242,13 @@ def rendering_pendulum():
     return Rendering(gym.make("Pendulum-v1"))
 
 
-def test_envs_that_render_are_closed_not_kept():
-    evaluate.close_idle_envs()
-    Recorded.closed.clear()
+def test_envs_that_render_are_closed_not_kept(empty_pool):
     job = EvalJob(rendering_pendulum, PolicySnapshot.of(make_policy(3, 1)), (1,), num_envs=1)
     assert run_episodes(job)[0].length == 200
     assert Recorded.closed == [True] and not evaluate._IDLE_ENVS
 
 
-def test_the_pool_keeps_the_most_recent_factories_and_skips_unpicklable_ones():
-    evaluate.close_idle_envs()
+def test_the_pool_keeps_the_most_recent_factories_and_skips_unpicklable_ones(empty_pool):
     policy = PolicySnapshot.of(make_policy(3, 1))
     factories = [functools.partial(short_episodes, "Pendulum-v1", steps) for steps in (5, 6, 7)]
     for make_env in factories:
