@@ -20,10 +20,13 @@ shared machine. The speed-ups are against the one-env loop.
 ``--profile SUITE:PROFILE`` (e.g. ``sparse-mujoco:quick``) takes the episodes, MLP and precision
 of that suite's profile and its lockstep env count (``eval_envs``, at most one per episode), so
 the figures are those of the suite's own evaluation; flags given as well override it.
+``--device cuda`` runs the policy on a GPU in both the one-env loop and the evaluator (as
+in-process evaluation on a trainer's GPU does); the policy's time then includes waiting for
+the GPU's result.
 
     python benchmarks/evaluate.py [--envs metaworld:door-open,gym:HalfCheetah-v5]
         [--profile SUITE:PROFILE] [--episodes 20] [--num-envs 10] [--hidden 1024,1024,1024]
-        [--threads 1] [--precision fp32|bf16] [--json]
+        [--threads 1] [--precision fp32|bf16] [--device cpu|cuda] [--json]
 """
 
 from __future__ import annotations
@@ -94,13 +97,17 @@ def timed_act(original):
     def act(self: MLPPolicy, obs: torch.Tensor) -> torch.Tensor:
         start = time.perf_counter()
         try:
-            return original(self, obs)
+            actions = original(self, obs)
+            if actions.is_cuda:
+                torch.cuda.synchronize()  # count the GPU's time, not only the launches
+            return actions
         finally:
             TIMERS["policy"] += time.perf_counter() - start
     return act
 
 
-def one_env_loop(policy: MLPPolicy, env: gym.Env, seeds: list[int]) -> tuple[list[float], int]:
+def one_env_loop(policy: MLPPolicy, env: gym.Env, seeds: list[int],
+                 device: torch.device) -> tuple[list[float], int]:
     returns, steps = [], 0
     for seed in seeds:
         obs, _ = env.reset(seed=seed)
@@ -108,7 +115,8 @@ def one_env_loop(policy: MLPPolicy, env: gym.Env, seeds: list[int]) -> tuple[lis
         while not done:
             start = time.perf_counter()
             with torch.inference_mode():
-                action = policy.act(torch.as_tensor(obs[None], dtype=torch.float32))[0].numpy()
+                obs_row = torch.as_tensor(obs[None], dtype=torch.float32).to(device)
+                action = policy.act(obs_row)[0].cpu().numpy()
             TIMERS["policy"] += time.perf_counter() - start
             obs, reward, terminated, truncated, _ = env.step(action)
             total += float(reward)
@@ -118,7 +126,8 @@ def one_env_loop(policy: MLPPolicy, env: gym.Env, seeds: list[int]) -> tuple[lis
     return returns, steps
 
 
-def bench(name: str, episodes: int, num_envs: int, hidden: tuple[int, ...], precision: str) -> dict:
+def bench(name: str, episodes: int, num_envs: int, hidden: tuple[int, ...], precision: str,
+          device: torch.device) -> dict:
     probe = make_env(name)
     obs_dim, act_dim = probe.observation_space.shape[0], probe.action_space.shape[0]
     torch.manual_seed(0)
@@ -128,20 +137,21 @@ def bench(name: str, episodes: int, num_envs: int, hidden: tuple[int, ...], prec
     seeds = list(range(1_000_000, 1_000_000 + episodes))
     result: dict[str, Any] = {"env": name, "episodes": episodes, "num_envs": num_envs,
                               "hidden": list(hidden), "threads": torch.get_num_threads(),
-                              "precision": precision}
+                              "precision": precision, "device": str(device)}
     modes = {}
     close_idle_envs()
     for mode in ("one_env", "vectorised", "vectorised_reused"):
         TIMERS.update(policy=0.0, env=0.0, make=0.0)
         start = time.perf_counter()
         if mode == "one_env":
-            returns, steps = one_env_loop(policy, probe, seeds)
+            returns, steps = one_env_loop(policy.to(device), probe, seeds, device)
         else:
             original = MLPPolicy.act
             MLPPolicy.act = timed_act(original)
             try:
                 records = evaluate_policy(policy, functools.partial(make_env, name), seeds,
-                                          num_envs=num_envs, precision=precision)
+                                          num_envs=num_envs, precision=precision,
+                                          device=device)
             finally:
                 MLPPolicy.act = original
             returns, steps = [r.episode_return for r in records], sum(r.length for r in records)
@@ -197,6 +207,7 @@ def main() -> None:
     parser.add_argument("--precision", choices=("fp32", "bf16"),
                         help="the vectorised evaluator's MLP precision (the one-env loop: fp32; "
                              "default fp32)")
+    parser.add_argument("--device", default="cpu", help="where the policy runs: cpu | cuda")
     parser.add_argument("--json", action="store_true", help="one JSON object on the last line")
     args = parser.parse_args()
     defaults = profile_defaults(args.profile) if args.profile else {
@@ -207,10 +218,11 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     if args.profile:
         print(f"{args.profile}: {args.episodes} episodes, {args.num_envs} envs, MLP "
-              f"{'x'.join(map(str, args.hidden))}, {args.precision}")
+              f"{'x'.join(map(str, args.hidden))}, {args.precision}, policy on {args.device}")
     results = []
     for name in args.envs.split(","):
-        result = bench(name, args.episodes, args.num_envs, args.hidden, args.precision)
+        result = bench(name, args.episodes, args.num_envs, args.hidden, args.precision,
+                       torch.device(args.device))
         results.append(result)
         one, vec, reused = (result[mode] for mode in ("one_env", "vectorised",
                                                       "vectorised_reused"))

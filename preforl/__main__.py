@@ -57,7 +57,7 @@ def _collect(args: argparse.Namespace) -> int:
 def _evaluate(args: argparse.Namespace) -> int:
     from preforl.run import evaluate_saved_run
 
-    print(json.dumps(evaluate_saved_run(args.run, episodes=args.episodes)))
+    print(json.dumps(evaluate_saved_run(args.run, episodes=args.episodes, device=args.device)))
     return 0
 
 
@@ -103,6 +103,7 @@ def _parser() -> argparse.ArgumentParser:
     evaluate = commands.add_parser("evaluate", help="evaluate a finished run's checkpoint")
     evaluate.add_argument("--run", required=True, help="the run directory of `train`")
     evaluate.add_argument("--episodes", type=int, help="default: the run's eval_episodes")
+    evaluate.add_argument("--device", default="auto", help="where the policy runs: auto | cpu | cuda")
     evaluate.set_defaults(command=_evaluate)
 
     suites = commands.add_parser("suites", help="list suites and their tasks")

@@ -13,6 +13,7 @@ import atexit
 import pickle
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -59,6 +60,7 @@ class EvalJob:
     stop_on_success: bool = False  # end an episode at its first success (score is unchanged)
     policy_threads: int = 1  # torch intra-op threads while the job runs (see run_episodes)
     precision: str = "fp32"  # "bf16": the MLP may run with bf16 weights (see InferenceMLP)
+    device: str = "cpu"  # where the policy runs; the envs always step on the CPU
 
 
 class Executor(Protocol):
@@ -84,14 +86,16 @@ def evaluate_policy(
     num_envs: int = 10,
     stop_on_success: bool = False,
     precision: str = "fp32",
+    device: str | torch.device = "cpu",
 ) -> list[EpisodeRecord]:
     """Runs one episode per seed, split into ``jobs`` jobs for the executor; records come back
-    in seed order."""
+    in seed order. ``device`` is where the jobs run the policy, so it must exist where the
+    executor runs them (a GPU for in-process evaluation on a trainer's GPU)."""
     snapshot = PolicySnapshot.of(policy)
     chunks = [tuple(int(s) for s in chunk) for chunk in np.array_split(np.asarray(seeds), jobs)
               if len(chunk)]
-    batch = [EvalJob(make_env, snapshot, chunk, num_envs, stop_on_success, precision=precision)
-             for chunk in chunks]
+    batch = [EvalJob(make_env, snapshot, chunk, num_envs, stop_on_success, precision=precision,
+                     device=str(device)) for chunk in chunks]
     results = (executor or LocalExecutor()).map(run_episodes, batch)
     return [record for records in results for record in records]
 
@@ -115,7 +119,8 @@ def run_episodes(job: EvalJob) -> list[EpisodeRecord]:
 def _run_episodes(job: EvalJob) -> list[EpisodeRecord]:
     pending = list(job.seeds)
     env_count = min(job.num_envs, len(pending))
-    policy = _inference_layout(job.policy.build(), job.precision, env_count)
+    device = torch.device(job.device)
+    policy = _placed_policy(job.policy.build(), job.precision, env_count, device)
     key, pooled = _borrow_envs(job.make_env, env_count)
     envs = pooled[:env_count]
     finished = False
@@ -128,9 +133,9 @@ def _run_episodes(job: EvalJob) -> list[EpisodeRecord]:
             slots[i], observations[i] = _start(env, pending.pop(0))
         while any(slot is not None for slot in slots):
             active = [i for i, slot in enumerate(slots) if slot is not None]
-            batch = as_observations(np.stack([observations[i] for i in active]))
-            with torch.no_grad():
-                actions = policy.act(batch).numpy()
+            batch = as_observations(np.stack([observations[i] for i in active])).to(device)
+            with torch.no_grad(), _autocast(device, job.precision):
+                actions = policy.act(batch).cpu().numpy()
             for i, action in zip(active, actions, strict=True):
                 slot = slots[i]
                 assert slot is not None
@@ -202,6 +207,23 @@ atexit.register(close_idle_envs)
 def _close(envs: list[gym.Env]) -> None:
     for env in envs:
         env.close()
+
+
+def _placed_policy(policy: MLPPolicy, precision: str, batch_size: int,
+                   device: torch.device) -> MLPPolicy:
+    """The evaluated policy: on the CPU with an ``InferenceMLP``; on an accelerator the module
+    as it trained, moved there (one batched call costs a few kernel launches, and a bf16 policy
+    runs under autocast as in training)."""
+    if device.type == "cpu":
+        return _inference_layout(policy, precision, batch_size)
+    return policy.to(device)
+
+
+def _autocast(device: torch.device, precision: str) -> AbstractContextManager[Any]:
+    """bf16 autocast for a bf16 policy on an accelerator (on the CPU ``InferenceMLP`` casts)."""
+    if device.type != "cpu" and precision == "bf16":
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    return nullcontext()
 
 
 def _inference_layout(policy: MLPPolicy, precision: str, batch_size: int) -> MLPPolicy:

@@ -22,7 +22,7 @@ from preforl.evaluate import Executor, evaluate_policy
 from preforl.logger import JsonlLogger, Logger
 from preforl.policy import MLPPolicy
 from preforl.suites import Suite
-from preforl.trainer import Trainer
+from preforl.trainer import Trainer, resolve_device
 
 CHECKPOINT = "checkpoint.pt"
 RESULT = "result.json"
@@ -58,8 +58,10 @@ def load_dataset(suite: Suite, task: str, *, collect_missing: bool = True,
 
 
 def evaluator(suite: Suite, task: str, config: TrainConfig, executor: Executor | None = None,
-              jobs: int = 1):
-    """``policy -> eval metrics`` for the trainer: the suite's score on fixed episode seeds."""
+              jobs: int = 1, device: str | torch.device = "cpu"):
+    """``policy -> eval metrics`` for the trainer: the suite's score on fixed episode seeds.
+    The policy runs on ``device`` where the executor runs the episodes: in-process evaluation
+    may use the trainer's GPU, Ray tasks (1-CPU bundles) run it on their CPU."""
     suite = suite.for_obs(config.obs)
     seeds = suite.eval_seeds(task, config.seed, config.eval_episodes)
     make_env = suite.env_factory(task)
@@ -67,7 +69,7 @@ def evaluator(suite: Suite, task: str, config: TrainConfig, executor: Executor |
     def evaluate(policy: MLPPolicy) -> dict[str, float]:
         records = evaluate_policy(policy, make_env, seeds, executor=executor, jobs=jobs,
                                   num_envs=suite.eval_envs, stop_on_success=suite.stop_on_success,
-                                  precision=config.precision)
+                                  precision=config.precision, device=device)
         return suite.score(task, records)
 
     return evaluate
@@ -89,6 +91,7 @@ def train_run(
     """Trains (resuming from ``out/checkpoint.pt`` if there is one), evaluates, writes and
     returns ``result.json``'s content."""
     suite.check_task(task)
+    device = resolve_device(device)  # a missing GPU fails before any data is made
     out = prepare_output_dir(out)
     finished = out / RESULT
     if finished.exists():
@@ -110,7 +113,10 @@ def train_run(
     trainer.logger = logger or JsonlLogger(out / "metrics.jsonl", resume_from=resume_step)
     trainer.logger.log_params({**config.to_params(), "dataset_id": dataset.dataset_id,
                                "suite": suite.name, "task": task})
-    evaluate = evaluator(suite, task, config, executor, eval_jobs) if config.eval_episodes else None
+    evaluate = None
+    if config.eval_episodes:  # in this process, the policy is evaluated on the trainer's device
+        evaluate = evaluator(suite, task, config, executor, eval_jobs,
+                             device=trainer.device if executor is None else "cpu")
     summary = trainer.fit(evaluate=evaluate, checkpoint_path=checkpoint, progress=progress)
     result = {
         "suite": suite.name,
@@ -130,10 +136,13 @@ def train_run(
     return result
 
 
-def evaluate_saved_run(run_dir: str | Path, *, episodes: int | None = None) -> dict[str, float]:
-    """Re-evaluates the policy saved in a run directory of ``train_run``."""
+def evaluate_saved_run(run_dir: str | Path, *, episodes: int | None = None,
+                       device: str = "auto") -> dict[str, float]:
+    """Re-evaluates the policy saved in a run directory of ``train_run``, the policy on
+    ``device`` (auto: a GPU if there is one)."""
     from preforl.suites import get_suite
 
+    device = resolve_device(device)
     run_dir = Path(run_dir)
     if not (run_dir / RESULT).exists() or not (run_dir / CHECKPOINT).exists():
         raise PreforlError(f"{run_dir} holds no finished run ({RESULT} and {CHECKPOINT}); pass "
@@ -146,7 +155,7 @@ def evaluate_saved_run(run_dir: str | Path, *, episodes: int | None = None) -> d
     state = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=False)
     policy = MLPPolicy(**state["policy_init"])
     policy.load_state_dict(state["policy"])
-    return evaluator(suite, result["task"], config)(policy.eval())
+    return evaluator(suite, result["task"], config, device=device)(policy.eval())
 
 
 def set_threads(threads: int | None) -> None:

@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from preforl.config import TrainConfig
 from preforl.data.trajectories import TrajectoryDataset
-from preforl.errors import PreforlError
+from preforl.errors import ConfigError, PreforlError
 from preforl.logger import Logger, NullLogger
 from preforl.loss import pair_logits
 from preforl.pairs import PairBatch, PairSampler
@@ -43,9 +43,18 @@ def policy_inputs(batch: PairBatch) -> torch.Tensor:
 
 
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
+    """``auto``: a GPU if torch sees one, else the CPU; a named device must exist here."""
     if str(device) == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
+    try:
+        resolved = torch.device(device)
+    except RuntimeError:
+        raise ConfigError(f"--device {device}: not a device name; use auto, cpu or cuda") from None
+    if resolved.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"--device {device}: torch sees no CUDA GPU on this machine (torch "
+                          f"{torch.__version__}); use --device cpu, or auto to take a GPU "
+                          f"only where there is one")
+    return resolved
 
 
 class Trainer:

@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
 from preforl import suites
 from preforl.__main__ import main
@@ -94,3 +95,22 @@ def test_command_line_exit_has_no_traceback():
                           capture_output=True, text=True)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and "lam must be in (0, 1]" in proc.stderr
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a CUDA GPU")
+def test_missing_gpu_fails_before_any_data_is_made(capsys, monkeypatch, tmp_path):
+    def no_data(task):
+        raise AssertionError("a dataset was loaded")
+
+    patched = dataclasses.replace(suites.SUITES["metaworld"], load_dataset=no_data, collect=None)
+    monkeypatch.setitem(suites.SUITES, "metaworld", patched)
+    fails([*TRAIN, "--device", "cuda", "--out", str(tmp_path / "run")], capsys,
+          "--device cuda: torch sees no CUDA GPU", "--device cpu")
+    assert not (tmp_path / "run").exists()
+    fails(["evaluate", "--run", str(tmp_path / "run"), "--device", "cuda"], capsys,
+          "--device cuda: torch sees no CUDA GPU")
+
+
+def test_unknown_device_name(capsys, tmp_path):
+    fails([*TRAIN, "--device", "gpu0", "--out", str(tmp_path / "run")], capsys,
+          "--device gpu0: not a device name", "auto, cpu or cuda")

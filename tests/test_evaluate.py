@@ -1,5 +1,5 @@
 """Evaluation in the training precision (bf16 weights for a wide MLP where oneDNN has bf16
-kernels, fp32 everywhere else) and the envs kept between evaluation jobs."""
+kernels, fp32 everywhere else), the envs kept between evaluation jobs, and the policy on a GPU."""
 
 import functools
 import pickle
@@ -260,3 +260,41 @@ def test_the_pool_keeps_the_most_recent_factories_and_skips_unpicklable_ones(emp
     assert records[0].length == 200 and len(evaluate._IDLE_ENVS) == evaluate.POOLED_FACTORIES
     evaluate.close_idle_envs()
     assert not evaluate._IDLE_ENVS
+
+
+class RecordingExecutor:
+    """Records the jobs it is given and plays none (every episode: return 0, length 1)."""
+
+    def __init__(self):
+        self.jobs = []
+
+    def map(self, fn, jobs):
+        self.jobs += jobs
+        return [[evaluate.EpisodeRecord(seed, 0.0, False, 1) for seed in job.seeds]
+                for job in jobs]
+
+
+def test_the_evaluator_sends_its_device_with_every_job():
+    from preforl import run
+    from preforl.suites import get_suite
+
+    suite = get_suite("metaworld")
+    config = suite.config("quick", eval_episodes=4)
+    executor = RecordingExecutor()
+    scores = run.evaluator(suite, "door-open", config, executor, jobs=2,
+                           device=torch.device("cuda", 1))(make_policy(39, 4))
+    assert [job.device for job in executor.jobs] == ["cuda:1", "cuda:1"]
+    assert sum(len(job.seeds) for job in executor.jobs) == 4 and "score" in scores
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+@pytest.mark.parametrize("precision, tolerance", [("fp32", 1e-4), ("bf16", 2e-2)])
+def test_evaluation_on_a_gpu_plays_the_episodes_of_the_cpu(precision, tolerance, empty_pool):
+    policy = PolicySnapshot.of(make_policy(3, 1))
+    seeds = tuple(range(1_000_000, 1_000_006))
+    on_cpu = run_episodes(EvalJob(pendulum, policy, seeds, num_envs=3, precision=precision))
+    on_gpu = run_episodes(EvalJob(pendulum, policy, seeds, num_envs=3, precision=precision,
+                                  device="cuda"))
+    assert [(r.seed, r.length) for r in on_gpu] == [(r.seed, r.length) for r in on_cpu]
+    np.testing.assert_allclose([r.episode_return for r in on_gpu],
+                               [r.episode_return for r in on_cpu], rtol=tolerance)
