@@ -136,3 +136,25 @@ def test_vectorised_evaluation_matches_the_one_env_loop(root):
     door_human()
     assert_matches_one_env_loop(adroit.env_factory("door-human"), 39, 28, d4rl.eval_seeds(3, seed=1),
                                 num_envs=2)
+
+
+def test_door_reward_differs_from_d4rl_by_the_sign_of_its_hand_term():
+    """What adroit.py says of gymnasium-robotics' notice, against D4RL's door reward (mj_envs
+    door_v0: -0.1 * palm-handle distance, -0.1 * (hinge - 1.57)^2, -1e-5 * |qvel|^2, bonuses of
+    2, 8 and 10 past 0.2, 1.0 and 1.35 rad), computed here from the env's state."""
+    import gymnasium as gym
+
+    env = gym.make("AdroitHandDoor-v1")
+    door = env.unwrapped
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        _, reward, *_ = env.step(rng.uniform(-1, 1, env.action_space.shape))
+        distance = np.linalg.norm(door.data.site_xpos[door.grasp_site_id]
+                                  - door.data.site_xpos[door.handle_site_id])
+        hinge = float(door.data.qpos[door.door_hinge_addrs])
+        d4rl_reward = (-0.1 * distance - 0.1 * (hinge - 1.57) ** 2
+                       - 1e-5 * np.sum(door.data.qvel ** 2)
+                       + 2 * (hinge > 0.2) + 8 * (hinge > 1.0) + 10 * (hinge > 1.35))
+        assert reward == pytest.approx(d4rl_reward + 0.2 * distance, abs=1e-9)
+    env.close()

@@ -15,6 +15,13 @@ paper. Headline score: D4RL's normalized score, 100 * (mean return - min) / (max
 dataset's ``ref_min_score`` / ``ref_max_score`` when it has them, else D4RL's published
 constants (measured on the old D4RL envs, so approximate on gymnasium-robotics). The env's
 ``info["success"]`` at any step gives the success rate, reported beside the score.
+
+gymnasium-robotics 1.2.1-1.4.2 print a notice on import: door's, hammer's and relocate's dense
+rewards changed in 1.2.1 without a new env version. The change is the sign of the hand-to-object
+term (``+0.1 * distance`` a step where D4RL's envs had ``-0.1``; Gymnasium-Robotics PR 220), so
+returns here are higher than D4RL's envs would give by 0.2 * the summed distance. Measured on
+200-step episodes of zero and random actions (the hand never reaches the object, the worst case):
++7 to +12 return, i.e. +0.06 (hammer), +0.2-0.3 (relocate), +0.3-0.4 (door) normalized points.
 """
 
 from __future__ import annotations
