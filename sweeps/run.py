@@ -211,8 +211,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--num-cpus", type=int, help="CPUs of the local Ray (default: all)")
     p.add_argument("--cpus-per-trial", type=int, default=1, help="CPUs of a trial's training")
     p.add_argument("--eval-workers", type=int, default=1,
-                   help="Ray tasks (1 CPU each) per evaluation; 0 = evaluate in the trial, "
-                        "the policy on its GPU if it has one")
+                   help="Ray tasks (1 CPU each) that evaluate beside the trial's own process; "
+                        "0 = the trial plays every episode (the policy on its GPU if it has one)")
     p.add_argument("--gpus-per-trial", type=float, default=0.0, help="GPUs per trial (0.5 ok)")
     p.add_argument("--max-failures", type=int, default=2, help="retries of a failing trial")
     p.add_argument("--address", help="Ray cluster: auto or HOST:PORT (default: RAY_ADDRESS, "

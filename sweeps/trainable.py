@@ -65,9 +65,9 @@ def train_trial(trial: dict[str, Any]) -> None:
         with checkpoint.as_directory() as folder:
             trainer.load(Path(folder) / CHECKPOINT_FILE)
     evaluate = None
-    if config.eval_episodes:  # evaluation bundles are CPU-only; without, on the trial's device
-        evaluate = evaluator(suite, spec.task, config, RayExecutor() if eval_workers else None,
-                             jobs=max(1, eval_workers),
+    if config.eval_episodes:  # one job in this process (on the trial's device), one per worker
+        executor = RayExecutor(local_device=trainer.device) if eval_workers else None
+        evaluate = evaluator(suite, spec.task, config, executor, jobs=1 + eval_workers,
                              device="cpu" if eval_workers else trainer.device)
     context = ray.get_runtime_context()
     info = {"dataset_id": dataset.dataset_id, "node_id": context.get_node_id(),

@@ -114,6 +114,59 @@ def children(uri, experiment):
     return client, kids
 
 
+def pendulum_jobs():
+    """Three evaluation jobs, each with its own env factory (episode lengths 40, 41, 42)."""
+    import functools
+
+    import gymnasium as gym
+    import torch
+
+    from preforl.evaluate import EvalJob, PolicySnapshot
+    from preforl.policy import MLPPolicy
+
+    torch.manual_seed(0)
+    policy = PolicySnapshot.of(MLPPolicy(3, 1, (16,), kind="fixed_var",
+                                         action_low=-2 * torch.ones(1),
+                                         action_high=2 * torch.ones(1)))
+    return [EvalJob(functools.partial(gym.make, "Pendulum-v1", max_episode_steps=steps), policy,
+                    seeds, num_envs=2) for steps, seeds in ((40, (1, 2)), (41, (3, 4)), (42, (5,)))]
+
+
+def test_ray_executor_plays_the_first_job_here_and_the_others_as_tasks(local_ray):
+    import pickle
+
+    from preforl import evaluate
+    from preforl.evaluate import LocalExecutor, run_episodes
+    from sweeps.executor import RayExecutor
+
+    jobs = pendulum_jobs()
+    evaluate.close_idle_envs()
+    results = RayExecutor().map(run_episodes, jobs)
+    # only the first job's envs were built (and kept) in this process
+    assert list(evaluate._IDLE_ENVS) == [pickle.dumps(jobs[0].make_env)]
+    evaluate.close_idle_envs()
+    assert [[r.length for r in records] for records in results] == [[40, 40], [41, 41], [42]]
+    assert results == LocalExecutor().map(run_episodes, jobs)  # the same episodes, bit for bit
+    evaluate.close_idle_envs()
+
+
+def test_ray_executor_runs_its_local_job_on_its_device_and_cancels_the_tasks_if_it_fails(
+        local_ray, monkeypatch):
+    from sweeps import executor
+
+    devices, cancelled = [], []
+
+    def failing(job):
+        devices.append(job.device)
+        raise RuntimeError("the local job failed")
+
+    monkeypatch.setattr(executor, "run_episodes", failing)
+    monkeypatch.setattr(executor.ray, "cancel", cancelled.append)
+    with pytest.raises(RuntimeError, match="the local job failed"):
+        executor.RayExecutor(local_device="cuda:0").map(failing, pendulum_jobs())
+    assert devices == ["cuda:0"] and len(cancelled) == 2
+
+
 def test_small_ablation_sweep_logs_every_trial(local_ray, tmp_path, capsys):
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     assert main([*LOCAL, "--algos", "preforl", "--grid", "sigma=0.01,0.05", "--seeds", "2",
