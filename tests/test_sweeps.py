@@ -67,6 +67,21 @@ def test_bad_input_fails_before_any_trial(argv, fragment, capsys, tmp_path):
     assert fragment in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("option, value, fragment", [
+    ("--cpus-per-trial", "0", "must be >= 1, got 0"), ("--eval-workers", "-1", "must be >= 0"),
+    ("--eval-workers", "x", "invalid int value: 'x'"), ("--num-cpus", "0", "must be >= 1"),
+    ("--gpus-per-trial", "-1", "must be >= 0"),
+    ("--gpus-per-trial", "1.5", "must be at most 1 or a whole number"),
+    ("--max-failures", "-2", "must be >= 0"), ("--eval-episodes", "0", "must be >= 1"),
+])
+def test_bad_resource_counts_fail_before_ray_starts(option, value, fragment, capsys, tmp_path):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--suite", "metaworld", option, value, "--storage", str(tmp_path / "ray")])
+    assert exit_info.value.code == 2
+    assert f"argument {option}: {fragment}" in capsys.readouterr().err
+    assert not (tmp_path / "ray").exists()
+
+
 @pytest.mark.parametrize("argv", [["--suite", "atari"], ["--suite", "metaworld", "--ablation", "x"]])
 def test_unknown_suite_or_ablation_lists_choices(argv, capsys):
     with pytest.raises(SystemExit) as exit_info:
