@@ -10,8 +10,8 @@ import json
 import sys
 from pathlib import Path
 
-from preforl.config import field_help, parse_assignments
-from preforl.errors import PreforlError
+from preforl.config import at_least, field_help, parse_assignments
+from preforl.errors import ConfigError, PreforlError
 from preforl.suites import PROFILES, SUITES, get_suite
 
 
@@ -33,8 +33,11 @@ def _train(args: argparse.Namespace) -> int:
 
     suite = get_suite(args.suite)
     suite.check_task(args.task)
-    config = suite.config(args.profile, algo=args.algo, seed=args.seed,
-                          **parse_assignments(args.set))
+    assignments = parse_assignments(args.set)
+    for name in ("algo", "seed"):
+        if name in assignments:
+            raise ConfigError(f"{name} is set by --{name}, not --set")
+    config = suite.config(args.profile, algo=args.algo, seed=args.seed, **assignments)
     out = args.out or Path("runs") / "train" / suite.name / args.task / f"{args.algo}-seed{args.seed}"
     set_threads(args.threads)
     result = train_run(suite, args.task, config, out, device=args.device,
@@ -78,23 +81,24 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument("--suite", required=True, help=f"one of {', '.join(SUITES)}")
     train.add_argument("--task", required=True, help="a task of the suite (see `suites`)")
     train.add_argument("--algo", default="preforl", help="preforl | bc | cpl")
-    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--seed", type=at_least(0), default=0)
     train.add_argument("--profile", default="paper", choices=PROFILES)
     train.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                        help="override a hyperparameter (repeatable)")
     train.add_argument("--out", help="run directory (default runs/train/SUITE/TASK/ALGO-seedN); "
                                      "an unfinished run there is resumed")
     train.add_argument("--device", default="auto", help="auto | cpu | cuda")
-    train.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
+    train.add_argument("--threads", type=at_least(1),
+                       help="torch threads (default: torch's choice)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.set_defaults(command=_train)
 
     collect = commands.add_parser("collect", help="generate and cache a suite's dataset")
     collect.add_argument("--suite", required=True)
     collect.add_argument("--task", required=True)
-    collect.add_argument("--episodes", type=int,
+    collect.add_argument("--episodes", type=at_least(1),
                          help="episodes (metaworld, default 50) or goals (maze2d, default 1000)")
-    collect.add_argument("--seed", type=int, default=0, help="first demonstration seed")
+    collect.add_argument("--seed", type=at_least(0), default=0, help="first demonstration seed")
     collect.add_argument("--obs", default="state", choices=("state", "image"),
                          help="image: also render 84x84 RGB frames (metaworld; ~10 frames/s "
                               "on a CPU)")
@@ -102,7 +106,7 @@ def _parser() -> argparse.ArgumentParser:
 
     evaluate = commands.add_parser("evaluate", help="evaluate a finished run's checkpoint")
     evaluate.add_argument("--run", required=True, help="the run directory of `train`")
-    evaluate.add_argument("--episodes", type=int, help="default: the run's eval_episodes")
+    evaluate.add_argument("--episodes", type=at_least(1), help="default: the run's eval_episodes")
     evaluate.add_argument("--device", default="auto", help="where the policy runs: auto | cpu | cuda")
     evaluate.set_defaults(command=_evaluate)
 

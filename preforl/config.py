@@ -6,12 +6,14 @@ search spaces and MLflow params. The paper's per-suite values live in ``preforl.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from preforl.data.seeds import SEED_BLOCK
 from preforl.errors import ConfigError
 
 ALGOS = ("preforl", "bc", "cpl")
@@ -96,7 +98,9 @@ class TrainConfig:
             (self.n_neighbors >= 1, f"n_neighbors must be >= 1, got {self.n_neighbors}"),
             (self.nprobe >= 1, f"nprobe must be >= 1, got {self.nprobe}"),
             (self.margin >= 0, f"margin must be >= 0, got {self.margin}"),
-            (self.eval_episodes >= 0, f"eval_episodes must be >= 0, got {self.eval_episodes}"),
+            (0 <= self.eval_episodes <= SEED_BLOCK,
+             f"eval_episodes must be in [0, {SEED_BLOCK}], got {self.eval_episodes}"),
+            (self.seed >= 0, f"seed must be >= 0, got {self.seed}"),
             (self.eval_every >= 0, f"eval_every must be >= 0, got {self.eval_every}"),
             (self.log_every >= 1, f"log_every must be >= 1, got {self.log_every}"),
             (self.checkpoint_every >= 0,
@@ -164,6 +168,17 @@ def parse_value(name: str, value: Any) -> Any:
     except ValueError:
         raise ConfigError(f"{name}={value!r} is not a valid {type(default).__name__}") from None
     return value
+
+
+def at_least(minimum: float, kind: type = int) -> Callable[[str], Any]:
+    """An argparse type for a command-line count: a ``kind`` number >= ``minimum``."""
+    def parse(text: str) -> Any:
+        value = kind(text)  # a ValueError reads "invalid int value: 'x'"
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {text}")
+        return value
+    parse.__name__ = kind.__name__
+    return parse
 
 
 def parse_assignments(assignments: Iterable[str]) -> dict[str, str]:

@@ -19,7 +19,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from preforl.config import ALGOS, parse_assignments  # noqa: E402
+from preforl.config import ALGOS, at_least, parse_assignments  # noqa: E402
 from preforl.errors import ConfigError, PreforlError  # noqa: E402
 from preforl.suites import PROFILES, SUITES, get_suite  # noqa: E402
 from sweeps.space import (  # noqa: E402
@@ -193,20 +193,9 @@ def _check_reachable(address: str) -> None:
         raise ConnectionError(f"nothing listens at {host}:{port}: {error.strerror or error}") from None
 
 
-def _at_least(minimum: float, kind: type = int) -> Any:
-    """An argparse type: a ``kind`` number >= ``minimum``."""
-    def parse(text: str) -> Any:
-        value = kind(text)  # a ValueError reads "invalid int value: 'x'"
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {text}")
-        return value
-    parse.__name__ = kind.__name__
-    return parse
-
-
 def _gpus(text: str) -> float:
     """GPUs per trial: a fraction of one GPU, or whole GPUs (what Ray can place)."""
-    value = _at_least(0, float)(text)
+    value = at_least(0, float)(text)
     if value > 1 and not value.is_integer():
         raise argparse.ArgumentTypeError(f"must be at most 1 or a whole number, got {text}")
     return value
@@ -226,15 +215,15 @@ def parser() -> argparse.ArgumentParser:
                    help="fix a hyperparameter for every trial (repeatable)")
     p.add_argument("--grid", action="append", default=[], metavar="NAME=V1,V2",
                    help="sweep any hyperparameter (repeatable), crossed with the rest")
-    p.add_argument("--eval-episodes", type=_at_least(1), help="evaluation episodes per evaluation")
-    p.add_argument("--num-cpus", type=_at_least(1), help="CPUs of the local Ray (default: all)")
-    p.add_argument("--cpus-per-trial", type=_at_least(1), default=1,
+    p.add_argument("--eval-episodes", type=at_least(1), help="evaluation episodes per evaluation")
+    p.add_argument("--num-cpus", type=at_least(1), help="CPUs of the local Ray (default: all)")
+    p.add_argument("--cpus-per-trial", type=at_least(1), default=1,
                    help="CPUs of a trial's training")
-    p.add_argument("--eval-workers", type=_at_least(0), default=1,
+    p.add_argument("--eval-workers", type=at_least(0), default=1,
                    help="Ray tasks (1 CPU each) that evaluate beside the trial's own process; "
                         "0 = the trial plays every episode (the policy on its GPU if it has one)")
     p.add_argument("--gpus-per-trial", type=_gpus, default=0.0, help="GPUs per trial (0.5 ok)")
-    p.add_argument("--max-failures", type=_at_least(0), default=2,
+    p.add_argument("--max-failures", type=at_least(0), default=2,
                    help="retries of a failing trial")
     p.add_argument("--address", help="Ray cluster: auto or HOST:PORT (default: RAY_ADDRESS, "
                                      "else a local Ray)")

@@ -89,6 +89,10 @@ def expand_trials(
         raise ConfigError(f"--seeds must be >= 1, got {seeds}")
     for task in tasks:
         suite.check_task(task)
+    given = set(grids) | set(overrides)
+    for name, option in (("algo", "--algos"), ("seed", "--seeds")):
+        if name in given:
+            raise ConfigError(f"{name} is set by {option}, not --set or --grid")
     grid = {**ablation_grid(suite, ablation), **grids}
     clash = sorted(set(grid) & set(overrides))
     if clash:

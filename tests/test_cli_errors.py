@@ -44,9 +44,32 @@ def test_unknown_task_lists_valid_ones(capsys):
     ("obs=rgb", "obs must be one of state, image, got 'rgb'"),
     ("encoder=vit", "encoder must be one of conv, resnet50, got 'vit'"),
     ("pretrained=maybe", "pretrained='maybe' is not a valid bool"),
+    ("eval_episodes=20000", "eval_episodes must be in [0, 10000], got 20000"),
+    ("seed=3", "seed is set by --seed, not --set"), ("algo=bc", "algo is set by --algo, not --set"),
 ])
 def test_bad_hyperparameters(capsys, assignment, fragment):
     fails([*TRAIN, "--set", assignment], capsys, fragment)
+
+
+def test_negative_seed_is_refused():
+    from preforl.config import TrainConfig
+    from preforl.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="seed must be >= 0, got -1"):
+        TrainConfig(seed=-1)
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    ([*TRAIN, "--seed", "-1"], "argument --seed: must be >= 0, got -1"),
+    ([*TRAIN, "--threads", "0"], "argument --threads: must be >= 1, got 0"),
+    (["collect", "--suite", "maze2d", "--task", "umaze", "--episodes", "0"],
+     "argument --episodes: must be >= 1, got 0"),
+    (["evaluate", "--run", "runs/x", "--episodes", "-2"], "argument --episodes: must be >= 1"),
+])
+def test_bad_counts_are_refused_by_the_parser(argv, fragment, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2 and fragment in capsys.readouterr().err
 
 
 def test_unknown_set_name_lists_valid_names(capsys):

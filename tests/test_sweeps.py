@@ -59,6 +59,8 @@ def test_grid_and_set_values_are_validated_before_anything_runs():
     (["--suite", "metaworld", "--seeds", "0"], "--seeds must be >= 1"),
     (["--suite", "metaworld", "--algos", "dqn"], "unknown algo dqn"),
     (["--suite", "metaworld", "--set", "sigmaa=1"], "unknown hyperparameter sigmaa"),
+    (["--suite", "metaworld", "--grid", "seed=1,2"], "seed is set by --seeds, not --set or --grid"),
+    (["--suite", "metaworld", "--set", "algo=bc"], "algo is set by --algos, not --set or --grid"),
     (["--suite", "metaworld", "--tracking-uri", "http://127.0.0.1:9"],
      "cannot reach the MLflow tracking server"),
 ])
