@@ -58,7 +58,7 @@ def run_sweep(args: argparse.Namespace, trainable: Any = None) -> int:
         overrides=parse_assignments(args.set), grids=parse_grids(args.grid),
         eval_episodes=args.eval_episodes)
     experiment = args.experiment or f"{suite.name}-{args.ablation}-{args.profile}"
-    storage = _storage(args.storage)
+    storage = _folder(args.storage or "runs/ray", "--storage")
     state = storage / experiment
     if args.resume and not state.exists():
         raise PreforlError(f"nothing to resume: no sweep {experiment!r} in {storage}; drop "
@@ -66,15 +66,18 @@ def run_sweep(args: argparse.Namespace, trainable: Any = None) -> int:
     if not args.resume and state.exists():
         raise PreforlError(f"sweep {experiment!r} already exists in {storage}; pass --resume to "
                            f"continue it, or --experiment NEW to start another")
+    report_dir = _folder(args.report_dir or storage.parent / "reports" / experiment,
+                         "--report-dir")  # checked now, written at the end
     tracking_uri = args.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI",
                                                          DEFAULT_TRACKING_URI)
     make_client(tracking_uri).search_experiments(max_results=1)  # fails fast when unusable
     _start_ray(args.address or os.environ.get("RAY_ADDRESS"), args.num_cpus)
-    return _tune(args, suite.name, trials, experiment, storage, tracking_uri, trainable)
+    return _tune(args, suite.name, trials, experiment, storage, report_dir, tracking_uri,
+                 trainable)
 
 
 def _tune(args: argparse.Namespace, suite: str, trials: list[TrialSpec], experiment: str,
-          storage: Path, tracking_uri: str, trainable: Any) -> int:
+          storage: Path, report_dir: Path, tracking_uri: str, trainable: Any) -> int:
     import ray
     from ray import tune
 
@@ -121,8 +124,7 @@ def _tune(args: argparse.Namespace, suite: str, trials: list[TrialSpec], experim
         print(f"FAILED {spec.key}: {str(error).strip().splitlines()[-1]}", file=sys.stderr)
     print(f"\nMLflow: experiment {experiment!r} at {tracking_uri}\n  mlflow ui "
           f"--backend-store-uri {tracking_uri}\nRay results: {storage / experiment}")
-    _write_report(tracking_uri, experiment,
-                  Path(args.report_dir) if args.report_dir else storage.parent / "reports" / experiment)
+    _write_report(tracking_uri, experiment, report_dir)
     return 1 if failed else 0
 
 
@@ -155,14 +157,15 @@ def format_table(rows: list[tuple[TrialSpec, dict[str, Any], Any]]) -> str:
     return "\n".join(lines)
 
 
-def _storage(path: str | None) -> Path:
-    storage = Path(path or "runs/ray").expanduser().resolve()
+def _folder(path: str | Path, option: str) -> Path:
+    """``path`` made if missing, or a message naming ``option`` when it cannot be."""
+    folder = Path(path).expanduser().resolve()
     try:
-        storage.mkdir(parents=True, exist_ok=True)
+        folder.mkdir(parents=True, exist_ok=True)
     except OSError as error:
-        raise PreforlError(f"cannot create --storage {storage} ({error.strerror}); pass a "
+        raise PreforlError(f"cannot create {option} {folder} ({error.strerror}); pass a "
                            f"writable folder") from None
-    return storage
+    return folder
 
 
 def _start_ray(address: str | None, num_cpus: int | None) -> None:

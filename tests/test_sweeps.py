@@ -54,6 +54,14 @@ def test_grid_and_set_values_are_validated_before_anything_runs():
                       ablation="lambda", overrides={"lam": "0.5"}, grids={})
 
 
+def test_unwritable_report_dir_fails_before_ray_starts(capsys, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")  # a folder under a file cannot be made, even by root
+    assert main(["--suite", "metaworld", "--storage", str(tmp_path / "ray"),
+                 "--report-dir", str(blocker / "report")]) == 2
+    assert f"cannot create --report-dir {blocker / 'report'}" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("argv, fragment", [
     (["--suite", "metaworld", "--tasks", "dance"], "unknown task 'dance'"),
     (["--suite", "metaworld", "--seeds", "0"], "--seeds must be >= 1"),
