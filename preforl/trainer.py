@@ -49,11 +49,18 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
     try:
         resolved = torch.device(device)
     except RuntimeError:
-        raise ConfigError(f"--device {device}: not a device name; use auto, cpu or cuda") from None
-    if resolved.type == "cuda" and not torch.cuda.is_available():
+        resolved = None
+    if resolved is None or resolved.type not in ("cpu", "cuda"):
+        raise ConfigError(f"--device {device}: not a device this tool runs on; use auto, cpu, "
+                          f"cuda or cuda:N")
+    gpus = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    if resolved.type == "cuda" and not gpus:
         raise ConfigError(f"--device {device}: torch sees no CUDA GPU on this machine (torch "
                           f"{torch.__version__}); use --device cpu, or auto to take a GPU "
                           f"only where there is one")
+    if resolved.type == "cuda" and (resolved.index or 0) >= gpus:
+        raise ConfigError(f"--device {device}: torch sees {gpus} CUDA GPU(s), cuda:0 to "
+                          f"cuda:{gpus - 1}")
     return resolved
 
 

@@ -134,6 +134,14 @@ def test_missing_gpu_fails_before_any_data_is_made(capsys, monkeypatch, tmp_path
           "--device cuda: torch sees no CUDA GPU")
 
 
-def test_unknown_device_name(capsys, tmp_path):
-    fails([*TRAIN, "--device", "gpu0", "--out", str(tmp_path / "run")], capsys,
-          "--device gpu0: not a device name", "auto, cpu or cuda")
+@pytest.mark.parametrize("name", ["gpu0", "mps", "meta"])
+def test_unknown_device_name(name, capsys, tmp_path):
+    fails([*TRAIN, "--device", name, "--out", str(tmp_path / "run")], capsys,
+          f"--device {name}: not a device this tool runs on", "auto, cpu, cuda or cuda:N")
+
+
+def test_gpu_index_past_the_gpus_here(monkeypatch, capsys, tmp_path):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    fails([*TRAIN, "--device", "cuda:2", "--out", str(tmp_path / "run")], capsys,
+          "--device cuda:2: torch sees 2 CUDA GPU(s), cuda:0 to cuda:1")
