@@ -204,6 +204,15 @@ def test_no_runs_and_unknown_experiment_fail_clearly(tmp_path, capsys):
     assert not (tmp_path / "report.md").exists()
 
 
+def test_missing_sqlite_store_fails_clearly_and_is_not_created(tmp_path, capsys):
+    missing = tmp_path / "elsewhere" / "mlflow.db"
+    assert main(["--tracking-uri", f"sqlite:///{missing}", "--experiment", "sweep",
+                 "--out", str(tmp_path / "report")]) == 2
+    err = capsys.readouterr().err
+    assert f"no MLflow store at sqlite:///{missing}" in err and "--tracking-uri" in err
+    assert not missing.exists() and not (tmp_path / "report").exists()
+
+
 def test_cli_combines_experiments(store, tmp_path, capsys):
     other = Store(tmp_path, experiment="maze")
     other.add("maze2d", "umaze", "bc", 0, [1.5])

@@ -80,9 +80,10 @@ class MlflowLogger:
         pass
 
 
-def make_client(tracking_uri: str) -> MlflowClient:
+def make_client(tracking_uri: str, *, must_exist: bool = False) -> MlflowClient:
     """A client for ``tracking_uri``, checked first: an unreachable server fails at once with
-    a message, instead of retrying for minutes inside the first logging call."""
+    a message, instead of retrying for minutes inside the first logging call. A sqlite store
+    is made if missing, unless ``must_exist`` (a reader's missing store is a wrong path)."""
     if tracking_uri.startswith(("http://", "https://")):
         try:
             with urllib.request.urlopen(tracking_uri.rstrip("/") + "/health", timeout=5) as reply:
@@ -94,7 +95,11 @@ def make_client(tracking_uri: str) -> MlflowClient:
                 f"(mlflow server --host 127.0.0.1 --port PORT ...) or pass another --tracking-uri"
             ) from None
     elif tracking_uri.startswith("sqlite:///"):
-        Path(tracking_uri.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+        database = Path(tracking_uri.removeprefix("sqlite:///"))
+        if must_exist and not database.is_file():
+            raise TrackingError(f"no MLflow store at {tracking_uri} ({database.resolve()} does "
+                                f"not exist); pass the --tracking-uri the sweep logged to")
+        database.parent.mkdir(parents=True, exist_ok=True)
     return MlflowClient(tracking_uri=tracking_uri)
 
 

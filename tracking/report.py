@@ -57,7 +57,7 @@ class Report:
 def build_report(tracking_uri: str, experiments: list[str], out: str | Path, *,
                  log_to_mlflow: bool = True) -> Report:
     """Reads the runs, writes every output to ``out`` and (optionally) logs it to MLflow."""
-    client = make_client(tracking_uri)
+    client = make_client(tracking_uri, must_exist=True)
     runs = load_runs(client, experiments)
     if not runs.results:
         skipped = runs.skipped_text
