@@ -71,6 +71,10 @@ def test_unwritable_report_dir_fails_before_ray_starts(capsys, tmp_path):
     (["--suite", "metaworld", "--set", "algo=bc"], "algo is set by --algos, not --set or --grid"),
     (["--suite", "metaworld", "--tracking-uri", "http://127.0.0.1:9"],
      "cannot reach the MLflow tracking server"),
+    (["--suite", "metaworld", "--tracking-uri", "./mlruns"],
+     "--tracking-uri ./mlruns: MLflow 3 keeps runs in a database or behind a server"),
+    (["--suite", "metaworld", "--tracking-uri", "file:///tmp/mlruns"], "use sqlite:///PATH"),
+    (["--suite", "metaworld", "--tracking-uri", "foo://bar"], "http(s)://HOST:PORT"),
 ])
 def test_bad_input_fails_before_any_trial(argv, fragment, capsys, tmp_path):
     assert main([*argv, "--storage", str(tmp_path / "ray")]) == 2

@@ -80,11 +80,22 @@ class MlflowLogger:
         pass
 
 
+WEB_SCHEMES = ("http", "https")
+TRACKING_SCHEMES = (*WEB_SCHEMES, "sqlite", "postgresql", "mysql", "mssql", "databricks")
+
+
 def make_client(tracking_uri: str, *, must_exist: bool = False) -> MlflowClient:
     """A client for ``tracking_uri``, checked first: an unreachable server fails at once with
     a message, instead of retrying for minutes inside the first logging call. A sqlite store
     is made if missing, unless ``must_exist`` (a reader's missing store is a wrong path)."""
-    if tracking_uri.startswith(("http://", "https://")):
+    scheme = (tracking_uri.partition("://")[0].partition("+")[0] if "://" in tracking_uri
+              else tracking_uri)  # postgresql+psycopg2://...; "databricks" alone
+    if scheme not in TRACKING_SCHEMES:
+        raise TrackingError(
+            f"--tracking-uri {tracking_uri}: MLflow 3 keeps runs in a database or behind a "
+            f"server; use sqlite:///PATH (e.g. {DEFAULT_TRACKING_URI}), http(s)://HOST:PORT or "
+            f"a database URI ({', '.join(s for s in TRACKING_SCHEMES if s not in WEB_SCHEMES)})")
+    if scheme in WEB_SCHEMES:
         try:
             with urllib.request.urlopen(tracking_uri.rstrip("/") + "/health", timeout=5) as reply:
                 reply.read()
