@@ -23,7 +23,7 @@ import gymnasium as gym
 import numpy as np
 
 from preforl.config import TrainConfig
-from preforl.data import adroit, antmaze, d4rl, maze2d, metaworld, mujoco
+from preforl.data import adroit, antmaze, d4rl, maze2d, metaworld, minari_store, mujoco
 from preforl.data.trajectories import TrajectoryDataset
 from preforl.errors import SuiteError
 from preforl.evaluate import EpisodeRecord
@@ -51,6 +51,8 @@ class Suite:
     # algo=cpl's dataset where it differs from load_dataset's (maze2d: relabelled failures, D-)
     cpl_dataset: Callable[[str], TrajectoryDataset] | None = None
     image: Suite | None = None  # the same suite on rendered images (obs=image), if it has one
+    # the published Minari datasets a task reads (suites without ``collect``)
+    published_ids: Callable[[str], Sequence[str]] | None = None
 
     def for_obs(self, obs: str) -> Suite:
         """This suite for ``obs`` (``state`` | ``image``)."""
@@ -61,6 +63,13 @@ class Suite:
             raise SuiteError(f"suite {self.name} has state observations only; obs=image is "
                              f"available for: {with_images}")
         return self.image
+
+    def missing_datasets(self, task: str) -> list[str]:
+        """The published datasets ``task`` reads that are not on disk (generated ones are made
+        when a run needs them)."""
+        if self.published_ids is None:
+            return []
+        return [did for did in self.published_ids(task) if not minari_store.dataset_exists(did)]
 
     def check_task(self, task: str) -> None:
         if task not in self.tasks:
@@ -200,6 +209,7 @@ SUITES: dict[str, Suite] = {
         env_factory=lambda task: adroit.env_factory(task),
         eval_seeds=lambda task, seed, n: d4rl.eval_seeds(n, seed),
         score=adroit.score,
+        published_ids=lambda task: [adroit.dataset_id(task)],
     ),
     "sparse-mujoco": Suite(
         name="sparse-mujoco",
@@ -211,6 +221,7 @@ SUITES: dict[str, Suite] = {
         eval_seeds=lambda task, seed, n: d4rl.eval_seeds(n, seed),
         score=mujoco.score,
         eval_envs=50,
+        published_ids=mujoco.published_ids,
     ),
     "antmaze": Suite(
         name="antmaze",
@@ -223,6 +234,7 @@ SUITES: dict[str, Suite] = {
         score=lambda task, records: success_score(records),
         stop_on_success=True,
         eval_envs=50,
+        published_ids=lambda task: [antmaze.dataset_id(task)],
     ),
 }
 

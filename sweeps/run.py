@@ -20,8 +20,9 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from preforl.config import ALGOS, at_least, parse_assignments  # noqa: E402
-from preforl.errors import ConfigError, PreforlError  # noqa: E402
-from preforl.suites import PROFILES, SUITES, get_suite  # noqa: E402
+from preforl.data.minari_store import datasets_root  # noqa: E402
+from preforl.errors import ConfigError, DatasetError, PreforlError  # noqa: E402
+from preforl.suites import PROFILES, SUITES, Suite, get_suite  # noqa: E402
 from sweeps.space import (  # noqa: E402
     ABLATIONS,
     DEFAULT_SEEDS,
@@ -57,6 +58,9 @@ def run_sweep(args: argparse.Namespace, trainable: Any = None) -> int:
         else args.seeds, profile=args.profile, ablation=args.ablation,
         overrides=parse_assignments(args.set), grids=parse_grids(args.grid),
         eval_episodes=args.eval_episodes)
+    address = args.address or os.environ.get("RAY_ADDRESS")
+    if not address:  # a local Ray's trials read this machine's datasets (a cluster's nodes: theirs)
+        _check_datasets(suite, tasks)
     experiment = args.experiment or f"{suite.name}-{args.ablation}-{args.profile}"
     storage = _folder(args.storage or "runs/ray", "--storage")
     state = storage / experiment
@@ -71,7 +75,7 @@ def run_sweep(args: argparse.Namespace, trainable: Any = None) -> int:
     tracking_uri = args.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI",
                                                          DEFAULT_TRACKING_URI)
     make_client(tracking_uri).search_experiments(max_results=1)  # fails fast when unusable
-    _start_ray(args.address or os.environ.get("RAY_ADDRESS"), args.num_cpus)
+    _start_ray(address, args.num_cpus)
     return _tune(args, suite.name, trials, experiment, storage, report_dir, tracking_uri,
                  trainable)
 
@@ -155,6 +159,17 @@ def format_table(rows: list[tuple[TrialSpec, dict[str, Any], Any]]) -> str:
         cell = "{:.1f} ± {:.1f}".format(*mean_std(done)) if done else "—"
         lines.append(f"| {task} | {algo} | {setting or '-'} | {cell} | {len(done)}/{len(scores)} |")
     return "\n".join(lines)
+
+
+def _check_datasets(suite: Suite, tasks: list[str]) -> None:
+    """Every published dataset the trials read is on disk, or one message with the commands."""
+    missing = sorted({did for task in tasks for did in suite.missing_datasets(task)})
+    if missing:
+        commands = " && ".join(f"minari download {did}" for did in missing)
+        raise DatasetError(
+            f"{len(missing)} Minari dataset(s) of this sweep are not on disk (datasets folder "
+            f"{datasets_root()}, set by MINARI_DATASETS_PATH): {', '.join(missing)}. Fetch "
+            f"them with: {commands}")
 
 
 def _folder(path: str | Path, option: str) -> Path:

@@ -4,6 +4,7 @@ Hopper-v5 rollouts in a temp MINARI_DATASETS_PATH."""
 
 import json
 import os
+import shutil
 
 import minari
 import numpy as np
@@ -89,6 +90,19 @@ def test_medium_expert_is_combined_once_and_atomically(root, monkeypatch):
     stamp = (root / "mujoco/hopper/medium-expert-v0/data/metadata.json").stat().st_mtime_ns
     mujoco.load("hopper-medium-expert")  # cached: not rebuilt
     assert (root / "mujoco/hopper/medium-expert-v0/data/metadata.json").stat().st_mtime_ns == stamp
+
+
+def test_missing_datasets_are_the_sources_until_combined(root):
+    suite = suites.get_suite("sparse-mujoco")
+    both = ["mujoco/hopper/medium-v0", "mujoco/hopper/expert-v0"]
+    assert suite.missing_datasets("hopper-medium-expert") == both
+    hopper("medium")
+    assert suite.missing_datasets("hopper-medium-expert") == both[1:]
+    assert suite.missing_datasets("hopper-medium") == []
+    hopper("expert", seeds=range(10, 14))
+    mujoco.load("hopper-medium-expert")  # builds the combined dataset
+    shutil.rmtree(root / "mujoco/hopper/expert-v0")
+    assert suite.missing_datasets("hopper-medium-expert") == []  # reads the combined one
 
 
 def test_train_end_to_end_logs_both_thresholds(root, tmp_path):

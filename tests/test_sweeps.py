@@ -54,6 +54,17 @@ def test_grid_and_set_values_are_validated_before_anything_runs():
                       ablation="lambda", overrides={"lam": "0.5"}, grids={})
 
 
+def test_missing_published_datasets_fail_before_ray_starts(capsys, tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
+    assert main(["--suite", "adroit", "--tasks", "pen-human,door-expert",
+                 "--storage", str(tmp_path / "ray")]) == 2
+    err = capsys.readouterr().err
+    assert "2 Minari dataset(s) of this sweep are not on disk" in err
+    assert str(tmp_path / "datasets") in err
+    assert ("minari download D4RL/door/expert-v2 && minari download D4RL/pen/human-v2") in err
+    assert not (tmp_path / "ray").exists()
+
+
 def test_unwritable_report_dir_fails_before_ray_starts(capsys, tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("")  # a folder under a file cannot be made, even by root

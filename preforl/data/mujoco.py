@@ -78,6 +78,12 @@ def download_hint(task: str) -> str:
     return hint
 
 
+def published_ids(task: str) -> list[str]:
+    """The Minari datasets the task reads: its combined dataset once built, else its sources."""
+    did = dataset_id(task)
+    return [did] if len(source_ids(task)) > 1 and dataset_exists(did) else source_ids(task)
+
+
 def ensure_dataset(task: str) -> str:
     """The task's dataset id, combining medium and expert first where needed (cached)."""
     did, sources = dataset_id(task), source_ids(task)
