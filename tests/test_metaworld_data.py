@@ -156,6 +156,60 @@ def test_collect_is_cached_and_reproducible(root, tmp_path, monkeypatch):
     assert store.dataset_digest(mw.collect(TASK, 2, progress=False)) == digest
 
 
+def test_stopped_collect_resumes_where_it_stopped(root, tmp_path, monkeypatch):
+    real = mw.scripted_episode
+    made = []
+
+    def stop_at_the_third(env, policy, seed, *args):
+        if len(made) == 2:
+            raise KeyboardInterrupt
+        made.append(seed)
+        return real(env, policy, seed, *args)
+
+    monkeypatch.setattr(mw, "scripted_episode", stop_at_the_third)
+    with pytest.raises(KeyboardInterrupt):
+        mw.collect(TASK, 3, progress=False)
+    did = mw.dataset_id(TASK, 3)
+    stash = root / ".preforl-partial" / did
+    assert not (root / did).exists()
+    assert sorted(p.name for p in stash.glob("*.npz")) == ["000000.npz", "000001.npz"]
+    made.clear()
+    monkeypatch.setattr(mw, "scripted_episode", lambda env, policy, seed, *args: (
+        made.append(seed), real(env, policy, seed, *args))[1])
+    assert mw.collect(TASK, 3, progress=False) == did
+    assert made == mw.demo_seeds(3)[2:]  # only the demo the stopped collect had not made
+    assert not (root / ".preforl-partial").exists()
+    resumed = store.dataset_digest(did)
+    monkeypatch.undo()
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "uninterrupted"))
+    assert store.dataset_digest(mw.collect(TASK, 3, progress=False)) == resumed
+
+
+def test_a_stash_round_trips_and_one_of_other_code_is_dropped(root):
+    from preforl.data.episode_stash import EpisodeStash
+
+    rng = np.random.default_rng(0)
+    record = store.EpisodeRecord(
+        {"image": rng.integers(0, 255, (3, 2, 2, 3), dtype=np.uint8), "state": rng.normal(size=(3, 4))},
+        rng.normal(size=(2, 4)).astype(np.float32), np.array([0.5, 1.0]), np.zeros(2, bool),
+        np.array([False, True]), {"success": np.array([False, True])}, None)
+    flat = store.EpisodeRecord(np.ones((3, 4)), np.ones((2, 1)), np.zeros(2), np.zeros(2, bool),
+                               np.ones(2, bool), {}, 7)
+    EpisodeStash("ns/task-v0", {"version": 1}).add(0, record)
+    EpisodeStash("ns/task-v0", {"version": 1}).add(1, flat)
+    first, second = EpisodeStash("ns/task-v0", {"version": 1}).load()
+    for key in ("image", "state"):
+        np.testing.assert_array_equal(first.observations[key], record.observations[key])
+        assert first.observations[key].dtype == record.observations[key].dtype
+    for name in ("actions", "rewards", "terminations", "truncations"):
+        np.testing.assert_array_equal(getattr(first, name), getattr(record, name))
+    np.testing.assert_array_equal(first.infos["success"], record.infos["success"])
+    assert first.seed is None and second.seed == 7 and second.infos == {}
+    np.testing.assert_array_equal(second.observations, flat.observations)
+    assert EpisodeStash("ns/task-v0", {"version": 2}).load() == []
+    assert not (root / ".preforl-partial").exists()
+
+
 @pytest.mark.parametrize("where", ["after_create", "inside_hdf5_write"])
 def test_interrupted_write_leaves_nothing(root, monkeypatch, where):
     if where == "after_create":

@@ -53,6 +53,7 @@ import numpy as np
 from metaworld.policies import ENV_POLICY_MAP
 from tqdm.auto import tqdm
 
+from preforl.data.episode_stash import EpisodeStash
 from preforl.data.minari_store import (
     EpisodeRecord,
     dataset_exists,
@@ -214,7 +215,8 @@ def collect(
     obs: str = "state",
 ) -> str:
     """Collects scripted demos as a Minari dataset (cached) and returns its id; ``obs="image"``
-    also records 84x84 frames (about 10 frames/s on a CPU: minutes for 50 demos)."""
+    also records 84x84 frames (about 10 frames/s on a CPU: minutes for 50 demos). Finished
+    demos are stashed as they come (``EpisodeStash``): a stopped collect resumes there."""
     name = env_name(task)
     if episodes < 1 or hold_steps < 0:
         raise ValueError(f"need episodes >= 1 and hold_steps >= 0, got {episodes}, {hold_steps}")
@@ -229,15 +231,23 @@ def collect(
     if render:
         observation_space = gym.spaces.Dict({"image": frame_space(), "state": observation_space})
     policy = ENV_POLICY_MAP[name]()
-    records, n_success = [], 0
+    requirements = [f"metaworld=={importlib.metadata.version('metaworld')}",
+                    f"mujoco=={importlib.metadata.version('mujoco')}"]
+    stash = EpisodeStash(did, {"env_kwargs": env_kwargs, "requirements": requirements})
+    records = stash.load()  # the demos of a collect that was stopped
+    n_success = sum(bool(r.infos["success"].any()) for r in records)
     try:
         with warnings.catch_warnings():  # the scripted policies warn about their gains
             warnings.filterwarnings("ignore", message="Constant.*too high")
-            bar = tqdm(seeds, desc=f"collect {task}", unit="ep", disable=not progress)
-            for s in bar:
+            bar = tqdm(seeds, desc=f"collect {task}", unit="ep", disable=not progress,
+                       initial=len(records))
+            for s in seeds[len(records):]:
                 records.append(scripted_episode(env, policy, s, hold_steps, render))
+                stash.add(len(records) - 1, records[-1])
                 n_success += bool(records[-1].infos["success"].any())
+                bar.update()
                 bar.set_postfix(success=n_success)
+            bar.close()
         images = (f" Observations: {IMAGE_SIZE}x{IMAGE_SIZE} uint8 RGB frames (H, W, 3) of "
                   f"camera {CAMERA} ('image') and the state vector ('state')." if render else "")
         write_dataset(
@@ -248,11 +258,11 @@ def collect(
                          f"to first success + {hold_steps} steps (max {MAX_EPISODE_STEPS}); "
                          f"failed demos kept. Success = any infos['success'].{images}"),
             algorithm_name=f"metaworld.policies.ENV_POLICY_MAP[{name!r}]",
-            requirements=[f"metaworld=={importlib.metadata.version('metaworld')}",
-                          f"mujoco=={importlib.metadata.version('mujoco')}"],
+            requirements=requirements,
             extra_metadata={"task": task, "hold_steps": hold_steps, "seed": seed, "obs": obs,
                             "reset_seeds": json.dumps(seeds), "scripted_success": n_success},
         )
+        stash.clear()
     finally:
         env.close()
     return did
