@@ -5,9 +5,10 @@ Episodes go one file each (``000000.npz``, ...) under ``<datasets root>/.preforl
 (hidden, so Minari's listings skip it; the dataset's own folder only ever appears complete, see
 ``minari_store``). Each file is written under a temporary name and renamed, so a file that is
 there is whole. A stash is used only by a generation with the same ``fingerprint`` (the
-generator's settings and package versions): episodes made by other code are dropped, not mixed
-in. Generators here are deterministic per episode seed, so a resumed generation writes the same
-dataset as one that was never stopped (tests/test_metaworld_data.py).
+generator's settings and the versions of the packages that make the episodes): a stash left by
+other versions is dropped, not mixed in. Generators here are deterministic per episode seed, so
+a resumed generation writes the same dataset as one that was never stopped
+(tests/test_metaworld_data.py).
 """
 
 from __future__ import annotations
@@ -59,9 +60,12 @@ class EpisodeStash:
     def clear(self) -> None:
         shutil.rmtree(self.folder, ignore_errors=True)
         for parent in self.folder.parents:  # empty namespace folders, up to the stash folder
-            if parent == datasets_root() or not parent.is_dir() or any(parent.iterdir()):
+            if parent == datasets_root():
                 break
-            parent.rmdir()
+            try:
+                parent.rmdir()
+            except OSError:  # not empty (another dataset's stash), or already gone
+                break
 
     def _path(self, index: int) -> Path:
         return self.folder / f"{index:06d}.npz"
