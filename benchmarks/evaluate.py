@@ -45,8 +45,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from preforl.evaluate import close_idle_envs, evaluate_policy  # noqa: E402
+from preforl.errors import ConfigError  # noqa: E402
+from preforl.evaluate import LocalExecutor, close_idle_envs, evaluate_policy  # noqa: E402
 from preforl.policy import MLPPolicy  # noqa: E402
+from preforl.trainer import resolve_device  # noqa: E402
 
 TIMERS = {"policy": 0.0, "env": 0.0, "make": 0.0}
 
@@ -150,8 +152,8 @@ def bench(name: str, episodes: int, num_envs: int, hidden: tuple[int, ...], prec
             MLPPolicy.act = timed_act(original)
             try:
                 records = evaluate_policy(policy, functools.partial(make_env, name), seeds,
-                                          num_envs=num_envs, precision=precision,
-                                          device=device)
+                                          executor=LocalExecutor(device), num_envs=num_envs,
+                                          precision=precision)
             finally:
                 MLPPolicy.act = original
             returns, steps = [r.episode_return for r in records], sum(r.length for r in records)
@@ -215,14 +217,17 @@ def main() -> None:
     for name, value in defaults.items():
         if getattr(args, name) is None:
             setattr(args, name, value)
+    try:
+        device = resolve_device(args.device)
+    except ConfigError as error:
+        raise SystemExit(f"error: {error}") from None
     torch.set_num_threads(args.threads)
     if args.profile:
         print(f"{args.profile}: {args.episodes} episodes, {args.num_envs} envs, MLP "
               f"{'x'.join(map(str, args.hidden))}, {args.precision}, policy on {args.device}")
     results = []
     for name in args.envs.split(","):
-        result = bench(name, args.episodes, args.num_envs, args.hidden, args.precision,
-                       torch.device(args.device))
+        result = bench(name, args.episodes, args.num_envs, args.hidden, args.precision, device)
         results.append(result)
         one, vec, reused = (result[mode] for mode in ("one_env", "vectorised",
                                                       "vectorised_reused"))

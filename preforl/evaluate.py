@@ -10,6 +10,7 @@ keeps the envs of its last jobs for the next ones (``_IDLE_ENVS``).
 from __future__ import annotations
 
 import atexit
+import dataclasses
 import pickle
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
@@ -60,20 +61,27 @@ class EvalJob:
     stop_on_success: bool = False  # end an episode at its first success (score is unchanged)
     policy_threads: int = 1  # torch intra-op threads while the job runs (see run_episodes)
     precision: str = "fp32"  # "bf16": the MLP may run with bf16 weights (see InferenceMLP)
-    device: str = "cpu"  # where the policy runs; the envs always step on the CPU
+    device: str = "cpu"  # where the policy runs (the executor's choice); envs step on the CPU
 
 
 class Executor(Protocol):
+    """Runs evaluation jobs and sets where each runs its policy (``EvalJob.device``): an
+    executor knows which devices the processes it runs jobs in have."""
+
     def map(self, fn: Callable[[EvalJob], list[EpisodeRecord]],
             jobs: Sequence[EvalJob]) -> list[list[EpisodeRecord]]: ...
 
 
 class LocalExecutor:
-    """Runs the jobs one after another in this process."""
+    """Runs the jobs one after another in this process, the policy on ``device`` (a trainer's
+    GPU, say)."""
+
+    def __init__(self, device: str | torch.device = "cpu") -> None:
+        self.device = str(device)
 
     def map(self, fn: Callable[[EvalJob], list[EpisodeRecord]],
             jobs: Sequence[EvalJob]) -> list[list[EpisodeRecord]]:
-        return [fn(job) for job in jobs]
+        return [fn(dataclasses.replace(job, device=self.device)) for job in jobs]
 
 
 def evaluate_policy(
@@ -86,16 +94,14 @@ def evaluate_policy(
     num_envs: int = 10,
     stop_on_success: bool = False,
     precision: str = "fp32",
-    device: str | torch.device = "cpu",
 ) -> list[EpisodeRecord]:
-    """Runs one episode per seed, split into ``jobs`` jobs for the executor; records come back
-    in seed order. ``device`` is where the jobs run the policy, so it must exist where the
-    executor runs them (a GPU for in-process evaluation on a trainer's GPU)."""
+    """Runs one episode per seed, split into ``jobs`` jobs for the executor (default: this
+    process, on the CPU); records come back in seed order."""
     snapshot = PolicySnapshot.of(policy)
     chunks = [tuple(int(s) for s in chunk) for chunk in np.array_split(np.asarray(seeds), jobs)
               if len(chunk)]
-    batch = [EvalJob(make_env, snapshot, chunk, num_envs, stop_on_success, precision=precision,
-                     device=str(device)) for chunk in chunks]
+    batch = [EvalJob(make_env, snapshot, chunk, num_envs, stop_on_success, precision=precision)
+             for chunk in chunks]
     results = (executor or LocalExecutor()).map(run_episodes, batch)
     return [record for records in results for record in records]
 
@@ -120,7 +126,7 @@ def _run_episodes(job: EvalJob) -> list[EpisodeRecord]:
     pending = list(job.seeds)
     env_count = min(job.num_envs, len(pending))
     device = torch.device(job.device)
-    policy = _placed_policy(job.policy.build(), job.precision, env_count, device)
+    policy = _inference_layout(job.policy.build(), job.precision, env_count, device)
     key, pooled = _borrow_envs(job.make_env, env_count)
     envs = pooled[:env_count]
     finished = False
@@ -209,14 +215,16 @@ def _close(envs: list[gym.Env]) -> None:
         env.close()
 
 
-def _placed_policy(policy: MLPPolicy, precision: str, batch_size: int,
-                   device: torch.device) -> MLPPolicy:
-    """The evaluated policy: on the CPU with an ``InferenceMLP``; on an accelerator the module
-    as it trained, moved there (one batched call costs a few kernel launches, and a bf16 policy
-    runs under autocast as in training)."""
-    if device.type == "cpu":
-        return _inference_layout(policy, precision, batch_size)
-    return policy.to(device)
+def _inference_layout(policy: MLPPolicy, precision: str, batch_size: int,
+                      device: str | torch.device = "cpu") -> MLPPolicy:
+    """The evaluated policy (same values up to rounding). On the CPU its MLP becomes an
+    ``InferenceMLP``; the encoder, the action squashing and the returned actions stay fp32. On
+    an accelerator it is the module as it trained, moved there (one batched call costs a few
+    kernel launches, and a bf16 policy runs under autocast as in training)."""
+    if torch.device(device).type != "cpu":
+        return policy.to(device)
+    policy.net = InferenceMLP(policy.net, precision, batch_size)
+    return policy
 
 
 def _autocast(device: torch.device, precision: str) -> AbstractContextManager[Any]:
@@ -224,13 +232,6 @@ def _autocast(device: torch.device, precision: str) -> AbstractContextManager[An
     if device.type != "cpu" and precision == "bf16":
         return torch.autocast(device.type, dtype=torch.bfloat16)
     return nullcontext()
-
-
-def _inference_layout(policy: MLPPolicy, precision: str, batch_size: int) -> MLPPolicy:
-    """The evaluated policy with its MLP as an ``InferenceMLP`` (same values up to rounding);
-    the encoder, the action squashing and the returned actions stay fp32."""
-    policy.net = InferenceMLP(policy.net, precision, batch_size)
-    return policy
 
 
 class InferenceMLP(torch.nn.Module):

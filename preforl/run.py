@@ -18,7 +18,7 @@ import torch
 from preforl.config import TrainConfig
 from preforl.data.trajectories import TrajectoryDataset
 from preforl.errors import PreforlError
-from preforl.evaluate import Executor, evaluate_policy
+from preforl.evaluate import Executor, LocalExecutor, evaluate_policy
 from preforl.logger import JsonlLogger, Logger
 from preforl.policy import MLPPolicy
 from preforl.suites import Suite
@@ -58,10 +58,8 @@ def load_dataset(suite: Suite, task: str, *, collect_missing: bool = True,
 
 
 def evaluator(suite: Suite, task: str, config: TrainConfig, executor: Executor | None = None,
-              jobs: int = 1, device: str | torch.device = "cpu"):
-    """``policy -> eval metrics`` for the trainer: the suite's score on fixed episode seeds.
-    The policy runs on ``device`` where the executor runs the episodes: in-process evaluation
-    may use the trainer's GPU, Ray tasks (1-CPU bundles) run it on their CPU."""
+              jobs: int = 1):
+    """``policy -> eval metrics`` for the trainer: the suite's score on fixed episode seeds."""
     suite = suite.for_obs(config.obs)
     seeds = suite.eval_seeds(task, config.seed, config.eval_episodes)
     make_env = suite.env_factory(task)
@@ -69,7 +67,7 @@ def evaluator(suite: Suite, task: str, config: TrainConfig, executor: Executor |
     def evaluate(policy: MLPPolicy) -> dict[str, float]:
         records = evaluate_policy(policy, make_env, seeds, executor=executor, jobs=jobs,
                                   num_envs=suite.eval_envs, stop_on_success=suite.stop_on_success,
-                                  precision=config.precision, device=device)
+                                  precision=config.precision)
         return suite.score(task, records)
 
     return evaluate
@@ -113,10 +111,8 @@ def train_run(
     trainer.logger = logger or JsonlLogger(out / "metrics.jsonl", resume_from=resume_step)
     trainer.logger.log_params({**config.to_params(), "dataset_id": dataset.dataset_id,
                                "suite": suite.name, "task": task})
-    evaluate = None
-    if config.eval_episodes:  # in this process, the policy is evaluated on the trainer's device
-        evaluate = evaluator(suite, task, config, executor, eval_jobs,
-                             device=trainer.device if executor is None else "cpu")
+    executor = executor or LocalExecutor(trainer.device)  # in-process: the trainer's device
+    evaluate = evaluator(suite, task, config, executor, eval_jobs) if config.eval_episodes else None
     summary = trainer.fit(evaluate=evaluate, checkpoint_path=checkpoint, progress=progress)
     result = {
         "suite": suite.name,
@@ -155,7 +151,7 @@ def evaluate_saved_run(run_dir: str | Path, *, episodes: int | None = None,
     state = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=False)
     policy = MLPPolicy(**state["policy_init"])
     policy.load_state_dict(state["policy"])
-    return evaluator(suite, result["task"], config, device=device)(policy.eval())
+    return evaluator(suite, result["task"], config, LocalExecutor(device))(policy.eval())
 
 
 def set_threads(threads: int | None) -> None:

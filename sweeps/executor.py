@@ -44,7 +44,8 @@ class RayExecutor:
             raise ValueError("RayExecutor runs preforl.evaluate.run_episodes jobs only")
         if not jobs:
             return []
-        remote = [_run_episodes_task.remote(job) for job in jobs[1:]]
+        remote = [_run_episodes_task.remote(dataclasses.replace(job, device="cpu"))
+                  for job in jobs[1:]]
         try:
             first = run_episodes(dataclasses.replace(jobs[0], device=self.local_device))
         except BaseException:

@@ -19,6 +19,7 @@ import torch
 from ray import tune
 
 from preforl.data import minari_store
+from preforl.evaluate import LocalExecutor
 from preforl.run import evaluator, load_dataset
 from preforl.suites import get_suite
 from preforl.trainer import Trainer
@@ -66,9 +67,9 @@ def train_trial(trial: dict[str, Any]) -> None:
             trainer.load(Path(folder) / CHECKPOINT_FILE)
     evaluate = None
     if config.eval_episodes:  # one job in this process (on the trial's device), one per worker
-        executor = RayExecutor(local_device=trainer.device) if eval_workers else None
-        evaluate = evaluator(suite, spec.task, config, executor, jobs=1 + eval_workers,
-                             device="cpu" if eval_workers else trainer.device)
+        executor = (RayExecutor(local_device=trainer.device) if eval_workers
+                    else LocalExecutor(trainer.device))
+        evaluate = evaluator(suite, spec.task, config, executor, jobs=1 + eval_workers)
     context = ray.get_runtime_context()
     info = {"dataset_id": dataset.dataset_id, "node_id": context.get_node_id(),
             "device": str(trainer.device),

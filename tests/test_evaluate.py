@@ -262,29 +262,24 @@ def test_the_pool_keeps_the_most_recent_factories_and_skips_unpicklable_ones(emp
     assert not evaluate._IDLE_ENVS
 
 
-class RecordingExecutor:
-    """Records the jobs it is given and plays none (every episode: return 0, length 1)."""
-
-    def __init__(self):
-        self.jobs = []
-
-    def map(self, fn, jobs):
-        self.jobs += jobs
-        return [[evaluate.EpisodeRecord(seed, 0.0, False, 1) for seed in job.seeds]
-                for job in jobs]
-
-
-def test_the_evaluator_sends_its_device_with_every_job():
+def test_in_process_evaluation_sends_its_device_with_every_job(monkeypatch):
     from preforl import run
+    from preforl.evaluate import LocalExecutor
     from preforl.suites import get_suite
 
+    jobs = []
+
+    def record(job):  # plays nothing: every episode return 0, length 1
+        jobs.append(job)
+        return [evaluate.EpisodeRecord(seed, 0.0, False, 1) for seed in job.seeds]
+
+    monkeypatch.setattr(evaluate, "run_episodes", record)
     suite = get_suite("metaworld")
     config = suite.config("quick", eval_episodes=4)
-    executor = RecordingExecutor()
-    scores = run.evaluator(suite, "door-open", config, executor, jobs=2,
-                           device=torch.device("cuda", 1))(make_policy(39, 4))
-    assert [job.device for job in executor.jobs] == ["cuda:1", "cuda:1"]
-    assert sum(len(job.seeds) for job in executor.jobs) == 4 and "score" in scores
+    scores = run.evaluator(suite, "door-open", config, LocalExecutor(torch.device("cuda", 1)),
+                           jobs=2)(make_policy(39, 4))
+    assert [job.device for job in jobs] == ["cuda:1", "cuda:1"]
+    assert sum(len(job.seeds) for job in jobs) == 4 and "score" in scores
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
