@@ -239,15 +239,13 @@ def collect(
     try:
         with warnings.catch_warnings():  # the scripted policies warn about their gains
             warnings.filterwarnings("ignore", message="Constant.*too high")
-            bar = tqdm(seeds, desc=f"collect {task}", unit="ep", disable=not progress,
-                       initial=len(records))
-            for s in seeds[len(records):]:
+            bar = tqdm(seeds[len(records):], desc=f"collect {task}", unit="ep",
+                       disable=not progress, initial=len(records), total=len(seeds))
+            for s in bar:
                 records.append(scripted_episode(env, policy, s, hold_steps, render))
                 stash.add(len(records) - 1, records[-1])
                 n_success += bool(records[-1].infos["success"].any())
-                bar.update()
                 bar.set_postfix(success=n_success)
-            bar.close()
         images = (f" Observations: {IMAGE_SIZE}x{IMAGE_SIZE} uint8 RGB frames (H, W, 3) of "
                   f"camera {CAMERA} ('image') and the state vector ('state')." if render else "")
         write_dataset(
