@@ -45,8 +45,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from preforl.env_pool import close_idle_envs  # noqa: E402
 from preforl.errors import ConfigError  # noqa: E402
-from preforl.evaluate import LocalExecutor, close_idle_envs, evaluate_policy  # noqa: E402
+from preforl.evaluate import LocalExecutor, evaluate_policy  # noqa: E402
 from preforl.policy import MLPPolicy  # noqa: E402
 from preforl.trainer import resolve_device  # noqa: E402
 

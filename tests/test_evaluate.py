@@ -10,16 +10,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from preforl import evaluate
-from preforl.evaluate import (
-    EvalJob,
-    PackedBf16Layer,
-    PackedFp32Layer,
-    PolicySnapshot,
-    RowMajorLayer,
-    _inference_layout,
-    run_episodes,
-)
+from preforl import env_pool, evaluate, inference
+from preforl.evaluate import EvalJob, PolicySnapshot, run_episodes
+from preforl.inference import PackedBf16Layer, PackedFp32Layer, RowMajorLayer, inference_layout
 from preforl.policy import MLPPolicy
 from tests.conftest import assert_matches_one_env_loop
 
@@ -31,15 +24,15 @@ def make_policy(obs_dim=17, act_dim=6):
 
 
 def needs_bf16_kernels():
-    if not evaluate.bf16_kernels_available():
+    if not inference.bf16_kernels_available():
         pytest.skip("this CPU's oneDNN has no bf16 kernels (bf16 evaluation runs fp32)")
 
 
 def test_bf16_layout_casts_only_the_mlp_and_stays_close_to_fp32():
     needs_bf16_kernels()
     snapshot = PolicySnapshot.of(make_policy())
-    fp32 = _inference_layout(snapshot.build(), "fp32", 50)
-    bf16 = _inference_layout(snapshot.build(), "bf16", 50)
+    fp32 = inference_layout(snapshot.build(), "fp32", 50)
+    bf16 = inference_layout(snapshot.build(), "bf16", 50)
     assert bf16.net.bf16 and not fp32.net.bf16
     assert all(isinstance(layer, PackedBf16Layer) for layer in bf16.net.layers)
     assert [layer.activation for layer in bf16.net.layers] == ["relu"] * 3 + ["none"]
@@ -60,7 +53,7 @@ def test_bf16_layout_casts_only_the_mlp_and_stays_close_to_fp32():
 def test_prepacked_bf16_layers_compute_the_plain_bf16_linears():
     needs_bf16_kernels()
     policy = make_policy()
-    bf16 = _inference_layout(PolicySnapshot.of(policy).build(), "bf16", 50)
+    bf16 = inference_layout(PolicySnapshot.of(policy).build(), "bf16", 50)
     linears = [layer for layer in policy.net if isinstance(layer, torch.nn.Linear)]
     for rows in (1, 7, 50, 64):  # the layout was picked for 50 rows; any count works
         obs = torch.randn(rows, 17)
@@ -97,9 +90,9 @@ def test_bf16_evaluation_runs_fp32_where_bf16_is_not_faster(case, monkeypatch):
         policy = MLPPolicy(17, 6, (256, 256, 256), kind="fixed_var",
                            action_low=-2 * torch.ones(6), action_high=torch.ones(6))
     else:
-        monkeypatch.setattr(evaluate, "bf16_kernels_available", lambda: False)
+        monkeypatch.setattr(inference, "bf16_kernels_available", lambda: False)
         policy = make_policy()
-    evaluated = _inference_layout(PolicySnapshot.of(policy).build(), "bf16", 50)
+    evaluated = inference_layout(PolicySnapshot.of(policy).build(), "bf16", 50)
     assert not evaluated.net.bf16
     obs = torch.randn(50, 17)
     with torch.no_grad():
@@ -130,10 +123,10 @@ def test_bf16_evaluation_is_deterministic():
 @pytest.fixture
 def empty_pool():
     """No envs kept from earlier jobs, none recorded as closed; the pool emptied afterwards."""
-    evaluate.close_idle_envs()
+    env_pool.close_idle_envs()
     Recorded.closed.clear()
     yield
-    evaluate.close_idle_envs()
+    env_pool.close_idle_envs()
 
 
 BUILT: list[str] = []  # the envs short_episodes built, by name
@@ -175,7 +168,7 @@ def test_reused_envs_play_the_episodes_new_envs_play(name, empty_pool):
     run_episodes(first)
     reused = run_episodes(second)  # two envs from the first job, one new
     assert BUILT == [name] * 3
-    evaluate.close_idle_envs()
+    env_pool.close_idle_envs()
     fresh = run_episodes(second)
     assert BUILT == [name] * 6
     assert reused == fresh  # the same returns, lengths and successes, bit for bit
@@ -210,7 +203,7 @@ def test_a_failed_job_closes_its_envs_and_pools_none(empty_pool):
     job = EvalJob(broken_pendulum, PolicySnapshot.of(make_policy(3, 1)), (1, 2), num_envs=2)
     with pytest.raises(RuntimeError, match="diverged"):
         run_episodes(job)
-    assert Recorded.closed == [True, True] and not evaluate._IDLE_ENVS
+    assert Recorded.closed == [True, True] and not env_pool._IDLE_ENVS
 
 
 FACTORY_CALLS: list[int] = []
@@ -229,7 +222,7 @@ def test_a_factory_failing_mid_build_closes_the_envs_it_built(empty_pool):
     job = EvalJob(pendulum_then_failure, PolicySnapshot.of(make_policy(3, 1)), (1, 2), num_envs=2)
     with pytest.raises(RuntimeError, match="licence"):
         run_episodes(job)
-    assert Recorded.closed == [True] and not evaluate._IDLE_ENVS
+    assert Recorded.closed == [True] and not env_pool._IDLE_ENVS
 
 
 class Rendering(Recorded):
@@ -245,7 +238,7 @@ def rendering_pendulum():
 def test_envs_that_render_are_closed_not_kept(empty_pool):
     job = EvalJob(rendering_pendulum, PolicySnapshot.of(make_policy(3, 1)), (1,), num_envs=1)
     assert run_episodes(job)[0].length == 200
-    assert Recorded.closed == [True] and not evaluate._IDLE_ENVS
+    assert Recorded.closed == [True] and not env_pool._IDLE_ENVS
 
 
 def test_the_pool_keeps_the_most_recent_factories_and_skips_unpicklable_ones(empty_pool):
@@ -253,13 +246,13 @@ def test_the_pool_keeps_the_most_recent_factories_and_skips_unpicklable_ones(emp
     factories = [functools.partial(short_episodes, "Pendulum-v1", steps) for steps in (5, 6, 7)]
     for make_env in factories:
         run_episodes(EvalJob(make_env, policy, (1,), num_envs=1))
-    kept = [pickle.loads(key) for key in evaluate._IDLE_ENVS]
-    assert [f.args for f in kept] == [f.args for f in factories[-evaluate.POOLED_FACTORIES:]]
+    kept = [pickle.loads(key) for key in env_pool._IDLE_ENVS]
+    assert [f.args for f in kept] == [f.args for f in factories[-env_pool.POOLED_FACTORIES:]]
     local = lambda: gym.make("Pendulum-v1")  # noqa: E731  (a lambda does not pickle)
     records = run_episodes(EvalJob(local, policy, (1,), num_envs=1))
-    assert records[0].length == 200 and len(evaluate._IDLE_ENVS) == evaluate.POOLED_FACTORIES
-    evaluate.close_idle_envs()
-    assert not evaluate._IDLE_ENVS
+    assert records[0].length == 200 and len(env_pool._IDLE_ENVS) == env_pool.POOLED_FACTORIES
+    env_pool.close_idle_envs()
+    assert not env_pool._IDLE_ENVS
 
 
 def test_in_process_evaluation_sends_its_device_with_every_job(monkeypatch):

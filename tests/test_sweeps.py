@@ -175,19 +175,19 @@ def pendulum_jobs():
 def test_ray_executor_plays_the_first_job_here_and_the_others_as_tasks(local_ray):
     import pickle
 
-    from preforl import evaluate
+    from preforl import env_pool
     from preforl.evaluate import LocalExecutor, run_episodes
     from sweeps.executor import RayExecutor
 
     jobs = pendulum_jobs()
-    evaluate.close_idle_envs()
+    env_pool.close_idle_envs()
     results = RayExecutor().map(run_episodes, jobs)
     # only the first job's envs were built (and kept) in this process
-    assert list(evaluate._IDLE_ENVS) == [pickle.dumps(jobs[0].make_env)]
-    evaluate.close_idle_envs()
+    assert list(env_pool._IDLE_ENVS) == [pickle.dumps(jobs[0].make_env)]
+    env_pool.close_idle_envs()
     assert [[r.length for r in records] for records in results] == [[40, 40], [41, 41], [42]]
     assert results == LocalExecutor().map(run_episodes, jobs)  # the same episodes, bit for bit
-    evaluate.close_idle_envs()
+    env_pool.close_idle_envs()
 
 
 def test_ray_executor_runs_its_local_job_on_its_device_and_cancels_the_tasks_if_it_fails(
