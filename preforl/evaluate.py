@@ -26,6 +26,8 @@ from preforl.policy import MLPPolicy, as_observations
 
 @dataclass(frozen=True)
 class EpisodeRecord:
+    """What an evaluation episode came to (a dataset's episodes are ``MinariEpisode``)."""
+
     seed: int
     episode_return: float
     success: bool  # the env's info["success"] at any step

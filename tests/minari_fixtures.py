@@ -18,7 +18,7 @@ import gymnasium as gym
 import gymnasium_robotics
 import numpy as np
 
-from preforl.data.minari_store import EpisodeRecord, write_dataset
+from preforl.data.minari_store import MinariEpisode, write_dataset
 
 gym.register_envs(gymnasium_robotics)
 Policy = Callable[[Any, np.random.Generator], np.ndarray]
@@ -29,7 +29,7 @@ def random_policy(space: gym.spaces.Box) -> Policy:
 
 
 def rollout(env: gym.Env, policy: Policy, seed: int, steps: int,
-            info_keys: Sequence[str]) -> EpisodeRecord:
+            info_keys: Sequence[str]) -> MinariEpisode:
     """One episode of at most ``steps`` steps, truncated there if it has not ended."""
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
@@ -51,7 +51,7 @@ def rollout(env: gym.Env, policy: Policy, seed: int, steps: int,
         stacked: Any = {k: np.stack([o[k] for o in observations]) for k in obs}
     else:
         stacked = np.stack(observations)
-    return EpisodeRecord(stacked, np.stack(actions), np.asarray(rewards), np.asarray(terms),
+    return MinariEpisode(stacked, np.stack(actions), np.asarray(rewards), np.asarray(terms),
                          np.asarray(truncs), {k: np.asarray(v) for k, v in infos.items()}, seed)
 
 
@@ -67,7 +67,7 @@ def rollout_dataset(
     info_keys: Sequence[str] = ("success",),
     success_episodes: Sequence[int] = (),
     extra_metadata: Mapping[str, Any] | None = None,
-) -> list[EpisodeRecord]:
+) -> list[MinariEpisode]:
     """Writes ``episodes`` real rollouts as Minari dataset ``dataset_id``; returns them."""
     env = gym.make(env_id, **dict(env_kwargs or {}))
     policy = policy or random_policy(env.action_space)

@@ -189,11 +189,11 @@ def test_a_stash_round_trips_and_one_of_other_code_is_dropped(root):
     from preforl.data.episode_stash import EpisodeStash
 
     rng = np.random.default_rng(0)
-    record = store.EpisodeRecord(
+    record = store.MinariEpisode(
         {"image": rng.integers(0, 255, (3, 2, 2, 3), dtype=np.uint8), "state": rng.normal(size=(3, 4))},
         rng.normal(size=(2, 4)).astype(np.float32), np.array([0.5, 1.0]), np.zeros(2, bool),
         np.array([False, True]), {"success": np.array([False, True])}, None)
-    flat = store.EpisodeRecord(np.ones((3, 4)), np.ones((2, 1)), np.zeros(2), np.zeros(2, bool),
+    flat = store.MinariEpisode(np.ones((3, 4)), np.ones((2, 1)), np.zeros(2), np.zeros(2, bool),
                                np.ones(2, bool), {}, 7)
     EpisodeStash("ns/task-v0", {"version": 1}).add(0, record)
     EpisodeStash("ns/task-v0", {"version": 1}).add(1, flat)
@@ -274,7 +274,7 @@ def test_generic_store_dict_observations_and_return_rule(root):
     eps = []
     for t, reward in ((4, 1.0), (6, 0.0)):
         obs = {k: rng.uniform(-1, 1, (t + 1, s.shape[0])) for k, s in space.spaces.items()}
-        eps.append(store.EpisodeRecord(obs, rng.uniform(-2, 2, (t, 2)).astype(np.float32),
+        eps.append(store.MinariEpisode(obs, rng.uniform(-2, 2, (t, 2)).astype(np.float32),
                                        np.full(t, reward), np.zeros(t, bool),
                                        np.eye(1, t, t - 1, dtype=bool)[0]))
     kwargs = dict(env_id="Meta-World/MT1", env_kwargs={"env_name": "door-open-v3"},

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from preforl.data.minari_store import EpisodeRecord, datasets_root
+from preforl.data.minari_store import MinariEpisode, datasets_root
 
 STASH_FOLDER = ".preforl-partial"
 
@@ -31,7 +31,7 @@ class EpisodeStash:
         self.folder = datasets_root() / STASH_FOLDER / dataset_id
         self.fingerprint = json.dumps(fingerprint, sort_keys=True)
 
-    def load(self) -> list[EpisodeRecord]:
+    def load(self) -> list[MinariEpisode]:
         """The episodes stashed so far, in order (none if the stash is another generation's)."""
         manifest = self.folder / "fingerprint.json"
         if not manifest.is_file() or manifest.read_text() != self.fingerprint:
@@ -42,7 +42,7 @@ class EpisodeStash:
             records.append(_read(path))
         return records
 
-    def add(self, index: int, record: EpisodeRecord) -> None:
+    def add(self, index: int, record: MinariEpisode) -> None:
         """Stashes episode ``index``. A stash removed meanwhile (a concurrent generation of the
         same dataset finished and cleared it) is made again."""
         for _ in range(2):
@@ -78,7 +78,7 @@ def _write_atomic(path: Path, write: Any) -> None:
     os.replace(tmp, path)
 
 
-def _arrays(record: EpisodeRecord) -> dict[str, np.ndarray]:
+def _arrays(record: MinariEpisode) -> dict[str, np.ndarray]:
     observations = record.observations
     arrays = ({f"obs/{k}": v for k, v in observations.items()} if isinstance(observations, dict)
               else {"obs": observations})
@@ -89,7 +89,7 @@ def _arrays(record: EpisodeRecord) -> dict[str, np.ndarray]:
     return arrays
 
 
-def _read(path: Path) -> EpisodeRecord:
+def _read(path: Path) -> MinariEpisode:
     with np.load(path, allow_pickle=False) as data:
         arrays = {name: data[name] for name in data.files}
     observations: Any = arrays.pop("obs", None)
@@ -98,7 +98,7 @@ def _read(path: Path) -> EpisodeRecord:
                         if k.startswith("obs/")}
     infos = {k.removeprefix("info/"): arrays.pop(k) for k in list(arrays) if k.startswith("info/")}
     seed = arrays.pop("seed")
-    return EpisodeRecord(observations, arrays["actions"], arrays["rewards"],
+    return MinariEpisode(observations, arrays["actions"], arrays["rewards"],
                          arrays["terminations"], arrays["truncations"], infos,
                          int(seed[0]) if len(seed) else None)
 

@@ -60,8 +60,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from preforl.data.maze_planner import KD, KP, SWITCH_RADIUS, Cell, MazePlanner, WaypointController
+from preforl.data.minari_store import MinariEpisode as EpisodeRecord
 from preforl.data.minari_store import (
-    EpisodeRecord,
     dataset_exists,
     flatten_observations,
     load_trajectories,

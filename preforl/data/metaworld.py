@@ -54,8 +54,8 @@ from metaworld.policies import ENV_POLICY_MAP
 from tqdm.auto import tqdm
 
 from preforl.data.episode_stash import EpisodeStash
+from preforl.data.minari_store import MinariEpisode as EpisodeRecord
 from preforl.data.minari_store import (
-    EpisodeRecord,
     dataset_exists,
     load_trajectories,
     success_from_infos,

@@ -54,8 +54,10 @@ IMAGE_KEY = "image"  # Dict-observation entry holding uint8 frames (H, W, 3)
 
 
 @dataclass(frozen=True)
-class EpisodeRecord:
-    """One episode in Minari's layout (see the module docstring)."""
+class MinariEpisode:
+    """One episode to write into a Minari dataset, in Minari's layout (see the module
+    docstring); loading gives training's ``trajectories.Episode``, without the final
+    observation."""
 
     observations: np.ndarray | dict[str, np.ndarray]  # T+1 rows
     actions: np.ndarray  # (T, act_dim)
@@ -116,7 +118,7 @@ def _sweep_stale_temps(root: Path) -> None:
                 shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _buffer(index: int, ep: EpisodeRecord) -> EpisodeBuffer:
+def _buffer(index: int, ep: MinariEpisode) -> EpisodeBuffer:
     n = len(ep.actions)
     for name in ("rewards", "terminations", "truncations"):
         if len(getattr(ep, name)) != n:
@@ -140,7 +142,7 @@ def _buffer(index: int, ep: EpisodeRecord) -> EpisodeBuffer:
 
 def write_dataset(
     dataset_id: str,
-    episodes: Sequence[EpisodeRecord],
+    episodes: Sequence[MinariEpisode],
     *,
     env_id: str | None,
     env_kwargs: Mapping[str, Any] | None,
