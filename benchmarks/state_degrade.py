@@ -1,9 +1,10 @@
 """Speed and recall of the state-based degradation neighbour table (preforl.degrade).
 
 Builds a synthetic pool of trajectory states and a set of query states, then times building a
-``StateDegrader`` and computing its neighbour table (``neighbour_table``: k-NN search plus the
-margin rule) with FAISS IVFFlat against the exact flat index, and reports the speed-up and the
-recall@1 of IVF (fraction of queries whose IVF nearest neighbour is the exact nearest one).
+``StateDegrader`` and computing its neighbour table (one ``degrade`` call on all the queries:
+k-NN search plus the margin rule) with FAISS IVFFlat against the exact flat index, and reports
+the speed-up and the recall@1 of IVF (fraction of queries whose IVF nearest neighbour is the
+exact nearest one).
 
 Synthetic data, meant to look like a robot dataset rather than uniform noise: 16 "key
 configurations" are drawn from N(0, 2^2 I) in ``dim`` dimensions (a Gaussian mixture). Each
@@ -13,9 +14,9 @@ observation noise (std 0.01). Trajectories are 1000 steps long. Queries are pool
 uniformly) plus N(0, 0.02^2 I) noise, i.e. nearby states as in a D+ versus D- search. Scores are
 uniform in [0, 1) (a dense per-step reward); they affect the margin rule, not the search cost.
 
-Exact search over 1M x 200k states is heavy (minutes on 2 cores): ``--exact-queries N`` times the
-exact table on the first N queries only and extrapolates linearly to all of them (said so in the
-output). Recall is measured on the first ``--recall-queries`` queries.
+Exact search over 1M x 200k states is heavy: ``--exact-queries N`` times the exact table on the
+first N queries only and extrapolates linearly to all of them (said so in the output). Recall is
+measured on the first ``--recall-queries`` queries.
 
     python benchmarks/state_degrade.py [--pool 1000000] [--queries 200000] [--dim 39]
         [--nprobe 10] [--nlist N] [--train-size N] [--exact-queries N] [--json]
@@ -65,11 +66,11 @@ def make_data(pool: int, queries: int, dim: int, seed: int = 0):
 
 
 def time_table(pool_data, query, query_scores, **kwargs):
-    """(degrader, table, build seconds, query seconds)."""
+    """(degrader, (actions, found) of every query, build seconds, query seconds)."""
     t0 = time.perf_counter()
     degrader = StateDegrader(*pool_data, **kwargs)
     t1 = time.perf_counter()
-    table = degrader.neighbour_table(query, query_scores)
+    table = degrader.degrade(query, query_scores)
     return degrader, table, t1 - t0, time.perf_counter() - t1
 
 
@@ -139,15 +140,17 @@ def main() -> None:
     exact_top1 = exact.search(query[:n_recall], k=1)[1][:, 0]
     ivf_top1 = ivf.search(query[:n_recall], k=1)[1][:, 0]
     recall = float((exact_top1 == ivf_top1).mean())
-    same_found = ivf_table.found[:n_exact] == exact_table.found
-    same_action = np.all(ivf_table.actions[:n_exact] == exact_table.actions, axis=1)
+    (ivf_actions, ivf_found), (exact_actions, exact_found) = ivf_table, exact_table
+    same_found = ivf_found[:n_exact] == exact_found
+    same_action = np.all(ivf_actions[:n_exact] == exact_actions, axis=1)
     agreement = float((same_found & same_action).mean())
+    found_fraction = float(ivf_found.mean())
     ivf_total, exact_total = ivf_build + ivf_query, exact_build + exact_query
     speedup = exact_total / ivf_total
     print(
         f"speed-up {speedup:.1f}x (total), {exact_query / ivf_query:.1f}x (query only); "
         f"recall@1 {recall:.4f} on {n_recall} queries; table agreement with exact "
-        f"{agreement:.4f} on {n_exact} queries; found {ivf_table.found_fraction:.3f}"
+        f"{agreement:.4f} on {n_exact} queries; found {found_fraction:.3f}"
     )
     if args.json:
         print(
@@ -173,7 +176,7 @@ def main() -> None:
                     "recall_at_1": recall,
                     "recall_queries": n_recall,
                     "table_agreement": agreement,
-                    "found_fraction": ivf_table.found_fraction,
+                    "found_fraction": found_fraction,
                 }
             )
         )

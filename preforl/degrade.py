@@ -8,14 +8,13 @@
   ``IndexIVFFlat`` (approximate; the paper's choice) or an exact ``IndexFlatL2``. A query with no
   qualifying neighbour is reported as not found; the caller falls back to ↓a for it.
 
-The pool index and the neighbour table are meant to be built once per dataset
-(``StateDegrader.neighbour_table``), then indexed per batch.
+The pool index is meant to be built once per dataset, and every preferred step degraded in one
+``degrade`` call (training keeps the result as its neighbour table, indexed per batch).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import TypeVar
 
 import faiss
@@ -60,32 +59,6 @@ def degrade_actions(
         raise ValueError("degrade_actions: high must be >= low in every action dimension")
     noise = torch.randn(actions.shape, generator=generator, device=actions.device, dtype=actions.dtype)
     return torch.clamp(actions + noise * (sigma * (high - low)), min=low, max=high)
-
-
-@dataclass(frozen=True)
-class NeighbourTable:
-    """State-degraded action for every row of a dataset, built once by ``neighbour_table``.
-
-    actions: (N, act_dim) numpy, the substitute action per row (zeros where not found);
-    found: (N,) bool numpy, False where no neighbour qualified (fall back to ↓a there).
-    """
-
-    actions: np.ndarray
-    found: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.found.shape[0])
-
-    @property
-    def found_fraction(self) -> float:
-        return float(self.found.mean()) if len(self) else 0.0
-
-    def to_torch(
-        self, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(actions, found) as tensors, ready to be indexed by batch rows."""
-        actions = torch.as_tensor(self.actions).to(device=device, dtype=dtype)
-        return actions, torch.as_tensor(self.found).to(device=device)
 
 
 class StateDegrader:
@@ -193,16 +166,6 @@ class StateDegrader:
                 torch.from_numpy(found).to(device=states.device),
             )
         return actions, found
-
-    def neighbour_table(
-        self, states: np.ndarray | torch.Tensor, scores: np.ndarray | torch.Tensor
-    ) -> NeighbourTable:
-        """The degraded action of every dataset row, computed once: states (N, obs_dim)."""
-        query, query_scores = self._check_queries(states, scores)
-        if query.ndim != 2:
-            raise ValueError(f"neighbour_table: states must be (N, obs_dim), got {query.shape}")
-        actions, found = self._lookup(query, query_scores)
-        return NeighbourTable(actions=actions, found=found)
 
     def search(
         self, states: np.ndarray | torch.Tensor, k: int | None = None

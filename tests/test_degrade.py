@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from preforl.degrade import MIN_IVF_POOL, NeighbourTable, StateDegrader, degrade_actions
+from preforl.degrade import MIN_IVF_POOL, StateDegrader, degrade_actions
 
 # ---------------------------------------------------------------- action-based degradation
 
@@ -236,19 +236,24 @@ def test_torch_in_torch_out_numpy_in_numpy_out_and_leading_shapes():
     np.testing.assert_array_equal(t_f.numpy(), np_f)
 
 
-def test_neighbour_table_matches_degrade():
+def test_the_whole_pool_in_one_call_matches_per_batch_calls():
+    """The neighbour table of a dataset (every row degraded once, as training does) is what
+    degrading its rows batch by batch gives, in numpy and in torch."""
     states, actions, scores = _random_pool(1200, 4, 2, seed=7)
     degrader = StateDegrader(
         torch.from_numpy(states), torch.from_numpy(actions), torch.from_numpy(scores), index="flat"
     )
-    table = degrader.neighbour_table(states, scores)  # the pool queried against itself
-    assert isinstance(table, NeighbourTable) and len(table) == 1200
-    a, f = degrader.degrade(states, scores)
-    np.testing.assert_array_equal(table.actions, a)
-    np.testing.assert_array_equal(table.found, f)
-    assert 0.0 < table.found_fraction < 1.0
-    t_a, t_f = table.to_torch()
+    table_a, table_f = degrader.degrade(states, scores)  # the pool queried against itself
+    assert table_a.shape == (1200, 2) and table_f.shape == (1200,)
+    for lo in (0, 500, 1000):
+        a, f = degrader.degrade(states[lo:lo + 200], scores[lo:lo + 200])
+        np.testing.assert_array_equal(table_a[lo:lo + 200], a)
+        np.testing.assert_array_equal(table_f[lo:lo + 200], f)
+    assert 0.0 < table_f.mean() < 1.0
+    t_a, t_f = degrader.degrade(torch.from_numpy(states), torch.from_numpy(scores))
     assert t_a.dtype == torch.float32 and t_f.dtype == torch.bool and t_a.shape == (1200, 2)
+    np.testing.assert_array_equal(t_a.numpy(), table_a)
+    np.testing.assert_array_equal(t_f.numpy(), table_f)
 
 
 def test_input_validation():
