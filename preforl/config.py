@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from preforl.data.seeds import SEED_BLOCK
+from preforl.degrade_checks import margin_check, n_neighbors_check, nprobe_check, sigma_check
 from preforl.errors import ConfigError
 
 ALGOS = ("preforl", "bc", "cpl")
@@ -68,8 +69,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         checks = [
             (self.algo in ALGOS, f"algo must be one of {', '.join(ALGOS)}, got {self.algo!r}"),
-            (self.sigma > 0, f"sigma must be > 0 (a fraction of the action range, e.g. 0.01), "
-                             f"got {self.sigma}"),
+            sigma_check(self.sigma),
             (0 < self.lam <= 1, f"lam must be in (0, 1], got {self.lam}"),
             (self.k >= 1, f"k must be >= 1, got {self.k}"),
             (self.window >= self.k, f"window must be >= k (k={self.k}), got {self.window}"),
@@ -95,9 +95,9 @@ class TrainConfig:
             (self.encoder_chunk >= 0,
              f"encoder_chunk must be >= 0 (0 = no chunks), got {self.encoder_chunk}"),
             (self.bc_coeff >= 0, f"bc_coeff must be >= 0, got {self.bc_coeff}"),
-            (self.n_neighbors >= 1, f"n_neighbors must be >= 1, got {self.n_neighbors}"),
-            (self.nprobe >= 1, f"nprobe must be >= 1, got {self.nprobe}"),
-            (self.margin >= 0, f"margin must be >= 0, got {self.margin}"),
+            n_neighbors_check(self.n_neighbors),
+            nprobe_check(self.nprobe),
+            margin_check(self.margin),
             (0 <= self.eval_episodes <= SEED_BLOCK,
              f"eval_episodes must be in [0, {SEED_BLOCK}], got {self.eval_episodes}"),
             (self.seed >= 0, f"seed must be >= 0, got {self.seed}"),

@@ -21,6 +21,8 @@ import faiss
 import numpy as np
 import torch
 
+from preforl.degrade_checks import margin_check, n_neighbors_check, nprobe_check, sigma_check
+
 ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 
 INDEX_TYPES = ("ivfflat", "flat")
@@ -45,8 +47,7 @@ def degrade_actions(
     """
     if not torch.is_tensor(actions) or not actions.is_floating_point():
         raise ValueError("degrade_actions: actions must be a floating-point torch tensor")
-    if not sigma > 0 or not math.isfinite(sigma):
-        raise ValueError(f"degrade_actions: sigma must be a finite number > 0, got {sigma!r}")
+    sigma_check(sigma).require("degrade_actions")
     low = torch.as_tensor(low, dtype=actions.dtype, device=actions.device)
     high = torch.as_tensor(high, dtype=actions.dtype, device=actions.device)
     act_dim = actions.shape[-1] if actions.ndim else None
@@ -109,12 +110,9 @@ class StateDegrader:
             )
         for name, array in (("pool_states", states), ("pool_actions", actions), ("pool_scores", scores)):
             _check_finite(array, name)
-        if not isinstance(n_neighbors, int) or n_neighbors < 1:
-            raise ValueError(f"StateDegrader: n_neighbors must be an int >= 1, got {n_neighbors!r}")
-        if not isinstance(nprobe, int) or nprobe < 1:
-            raise ValueError(f"StateDegrader: nprobe must be an int >= 1, got {nprobe!r}")
-        if not (math.isfinite(margin) and margin >= 0):
-            raise ValueError(f"StateDegrader: margin must be finite and >= 0, got {margin!r}")
+        n_neighbors_check(n_neighbors).require("StateDegrader")
+        nprobe_check(nprobe).require("StateDegrader")
+        margin_check(margin).require("StateDegrader")
         if index not in INDEX_TYPES:
             raise ValueError(f"StateDegrader: index must be one of {INDEX_TYPES}, got {index!r}")
         if nlist is not None and not (isinstance(nlist, int) and 1 <= nlist <= n):
