@@ -96,6 +96,25 @@ def _env_spec(env_id: str, env_kwargs: Mapping[str, Any]) -> gym.envs.registrati
     return spec
 
 
+def _build_and_publish(dataset_id: str, build: Callable[[Path], Any]) -> bool:
+    """Writes dataset ``dataset_id`` atomically (see the module docstring): ``build(tmp_root)``
+    makes it with Minari's datasets root switched to ``tmp_root``, a new hidden folder under the
+    real root; the complete dataset is then renamed into the real root. False if a concurrent
+    writer published it first. The temporary folder is removed in every case, and those that
+    killed writers left are swept first."""
+    root = datasets_root()
+    root.mkdir(parents=True, exist_ok=True)
+    _sweep_stale_temps(root)
+    tmp_root = root / f"{_TMP_PREFIX}{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp_root.mkdir()
+    try:
+        with _datasets_root_at(tmp_root):
+            build(tmp_root)
+        return _publish(tmp_root, dataset_id)
+    finally:
+        shutil.rmtree(tmp_root, ignore_errors=True)
+
+
 @contextlib.contextmanager
 def _datasets_root_at(path: Path) -> Iterator[None]:
     with _ENV_LOCK:
@@ -165,17 +184,13 @@ def write_dataset(
     if dataset_exists(dataset_id):
         return False
     buffers = [_buffer(i, ep) for i, ep in enumerate(episodes)]
-    root = datasets_root()
-    root.mkdir(parents=True, exist_ok=True)
-    _sweep_stale_temps(root)
-    tmp_root = root / f"{_TMP_PREFIX}{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    tmp_root.mkdir()
     kwargs = dict(env_kwargs or {})
     spec = _env_spec(env_id, kwargs) if env_id else None
     metadata = {"preforl_env_id": env_id or "", "preforl_env_kwargs": json.dumps(kwargs),
                 **dict(extra_metadata or {})}
-    try:
-        with _datasets_root_at(tmp_root), warnings.catch_warnings():
+
+    def build(_: Path) -> None:
+        with warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=UserWarning, module=r"minari\..*")
             dataset = minari.create_dataset_from_buffers(
                 dataset_id, buffers, env=spec, eval_env=spec,
@@ -185,9 +200,8 @@ def write_dataset(
                 requirements=requirements, data_format="hdf5", **_lossless(observation_space),
             )
             dataset.storage.update_metadata(metadata)
-        return _publish(tmp_root, dataset_id)
-    finally:
-        shutil.rmtree(tmp_root, ignore_errors=True)
+
+    return _build_and_publish(dataset_id, build)
 
 
 def _lossless(space: gym.Space) -> dict[str, bool]:
@@ -234,18 +248,13 @@ def combine_datasets(
             sources.append(minari.load_dataset(source, download=False))
         except FileNotFoundError:
             raise _missing(source, missing_hint) from None
-    root = datasets_root()
-    _sweep_stale_temps(root)
-    tmp_root = root / f"{_TMP_PREFIX}{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    tmp_root.mkdir()
-    try:
-        with _datasets_root_at(tmp_root):
-            (tmp_root / dataset_id).parent.mkdir(parents=True, exist_ok=True)
-            combined = minari.combine_datasets(sources, dataset_id)
-            combined.storage.update_metadata(dict(extra_metadata or {}))
-        return _publish(tmp_root, dataset_id)
-    finally:
-        shutil.rmtree(tmp_root, ignore_errors=True)
+
+    def build(tmp_root: Path) -> None:
+        (tmp_root / dataset_id).parent.mkdir(parents=True, exist_ok=True)
+        combined = minari.combine_datasets(sources, dataset_id)
+        combined.storage.update_metadata(dict(extra_metadata or {}))
+
+    return _build_and_publish(dataset_id, build)
 
 
 def flatten_observations(obs: np.ndarray | Mapping[str, Any]) -> np.ndarray:
