@@ -129,7 +129,7 @@ def bench(obs_dim: int, act_dim: int, hidden: tuple[int, ...], batch_size: int, 
                          precision=precision, operators=operators, eval_episodes=0, obs=obs,
                          encoder=encoder, pretrained=False,  # random weights: same speed
                          encoder_chunk=encoder_chunk)
-    trainer = Trainer(config, dataset, device=device)
+    trainer = Trainer.create(config, dataset, device=device)
     if trainer.device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(trainer.device)
     if image:  # the counted step is also the first warm-up step

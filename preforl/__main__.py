@@ -10,9 +10,11 @@ import json
 import sys
 from pathlib import Path
 
+from preforl.algorithms import ALGORITHMS
+from preforl.catalog import PROFILES, SUITES
 from preforl.config import at_least, field_help, parse_assignments
 from preforl.errors import ConfigError, PreforlError
-from preforl.suites import PROFILES, SUITES, get_suite
+from preforl.suites import get_suite
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -80,7 +82,7 @@ def _parser() -> argparse.ArgumentParser:
                                     f"  {name:<17}{text}" for name, text in field_help().items()))
     train.add_argument("--suite", required=True, help=f"one of {', '.join(SUITES)}")
     train.add_argument("--task", required=True, help="a task of the suite (see `suites`)")
-    train.add_argument("--algo", default="preforl", help="preforl | bc | cpl")
+    train.add_argument("--algo", default="preforl", help=" | ".join(ALGORITHMS))
     train.add_argument("--seed", type=at_least(0), default=0)
     train.add_argument("--profile", default="paper", choices=PROFILES)
     train.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",

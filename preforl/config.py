@@ -17,7 +17,6 @@ from preforl.data.seeds import SEED_BLOCK
 from preforl.degrade_checks import margin_check, n_neighbors_check, nprobe_check, sigma_check
 from preforl.errors import ConfigError
 
-ALGOS = ("preforl", "bc", "cpl")
 OPERATORS = ("action", "state", "action+state")
 POLICIES = ("fixed_var", "gaussian")
 PRECISIONS = ("fp32", "bf16")
@@ -68,7 +67,6 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         checks = [
-            (self.algo in ALGOS, f"algo must be one of {', '.join(ALGOS)}, got {self.algo!r}"),
             sigma_check(self.sigma),
             (0 < self.lam <= 1, f"lam must be in (0, 1], got {self.lam}"),
             (self.k >= 1, f"k must be >= 1, got {self.k}"),
@@ -111,6 +109,10 @@ class TrainConfig:
         for ok, message in checks:
             if not ok:
                 raise ConfigError(message)
+        # The registry's algorithms are typed against this module, so it is read here.
+        from preforl.algorithms import get_algorithm
+
+        get_algorithm(self.algo)
 
     @property
     def operator_list(self) -> tuple[str, ...]:

@@ -10,6 +10,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+__all__ = ["pair_logits", "pair_loss", "preforl_loss", "segment_scores"]
+
 
 def segment_scores(
     logp: torch.Tensor, *, alpha: float, gamma: float, mask: torch.Tensor | None = None
@@ -54,6 +56,11 @@ def pair_logits(
     return s_pos, s_neg, s_pos.unsqueeze(1) - lam * s_neg
 
 
+def pair_loss(logits: torch.Tensor) -> torch.Tensor:
+    """Eq. 6 from the pairs' preference logits S⁺ - λ S⁻: the mean of -log σ(logit)."""
+    return F.softplus(-logits).mean()
+
+
 def preforl_loss(
     logp_pos: torch.Tensor,
     logp_neg: torch.Tensor,
@@ -71,4 +78,4 @@ def preforl_loss(
     """
     _, _, logits = pair_logits(logp_pos, logp_neg, alpha=alpha, gamma=gamma, lam=lam, mask=mask,
                                neg_mask=neg_mask)
-    return F.softplus(-logits).mean()
+    return pair_loss(logits)

@@ -6,9 +6,10 @@
   BC is the negative log-likelihood.
 
 With λ < 1 the PREFORL loss is not invariant to the log-prob normaliser, so this choice changes
-what the method learns (see DESIGN.md). The mean is tanh-bounded to the action range. One
-forward pass gives (μ, log σ) for a batch of states; ``log_prob`` then scores any number of
-candidate actions per state, so every degraded copy of a segment reuses the positive's pass.
+what the method learns (docs/architecture.md, "Policy forms"). The mean is tanh-bounded to the
+action range. One forward pass gives (μ, log σ) for a batch of states; ``log_prob`` then scores
+any number of candidate actions per state, so every degraded copy of a segment reuses the
+positive's pass.
 
 With an ``encoder`` (``preforl.encoders``: ``conv`` | ``resnet50``) the policy sees only uint8
 RGB frames (..., H, W, 3) and the MLP runs on their features; ``obs_dim`` is then unused (0).
@@ -20,12 +21,20 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from torch import nn
 
 from preforl.encoders import build_encoder
+from preforl.resnet import load_imagenet_weights
+
+if TYPE_CHECKING:
+    from preforl.config import TrainConfig
+    from preforl.data.trajectories import TrajectoryDataset
+
+__all__ = ["MLPPolicy", "as_observations", "build_policy", "log_prob", "policy_std"]
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 FIXED_VAR_STD = math.sqrt(0.5)  # the std implied by log π = -‖μ - a‖²
@@ -84,6 +93,22 @@ class MLPPolicy(nn.Module):
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         """The deterministic action used in evaluation: the mean."""
         return self.forward(obs)[0]
+
+
+def build_policy(config: TrainConfig, dataset: TrajectoryDataset) -> MLPPolicy:
+    """The policy ``config`` asks for, sized for ``dataset`` (an image encoder sees its frames;
+    ResNet-50 starts from the ImageNet weights unless ``pretrained=false``)."""
+    image = config.obs == "image"
+    policy = MLPPolicy(
+        0 if image else dataset.obs_dim, dataset.act_dim, config.hidden, kind=config.policy,
+        action_low=dataset.action_low, action_high=dataset.action_high,
+        encoder=config.encoder if image else None,
+        image_size=dataset.images.shape[1] if image and dataset.images is not None else 84,
+    )
+    if image and config.encoder == "resnet50" and config.pretrained:
+        assert policy.encoder is not None
+        load_imagenet_weights(policy.encoder.trunk)
+    return policy
 
 
 def as_observations(batch: np.ndarray) -> torch.Tensor:

@@ -15,6 +15,7 @@ from typing import Any
 
 import torch
 
+from preforl.algorithms import get_algorithm
 from preforl.config import TrainConfig
 from preforl.data.trajectories import TrajectoryDataset
 from preforl.errors import PreforlError
@@ -22,9 +23,8 @@ from preforl.evaluate import Executor, LocalExecutor, evaluate_policy
 from preforl.logger import JsonlLogger, Logger
 from preforl.policy import MLPPolicy
 from preforl.suites import Suite
-from preforl.trainer import Trainer, resolve_device
+from preforl.trainer import CHECKPOINT_NAME, Trainer, resolve_device
 
-CHECKPOINT = "checkpoint.pt"
 RESULT = "result.json"
 
 
@@ -47,13 +47,13 @@ def prepare_output_dir(out: str | Path) -> Path:
 def load_dataset(suite: Suite, task: str, *, collect_missing: bool = True,
                  algo: str | None = None, obs: str = "state") -> TrajectoryDataset:
     """The task's dataset; a generated suite's dataset is generated (and cached) if missing.
-    ``algo="cpl"`` gets the suite's ``cpl_dataset`` where it has one (e.g. relabelled failures);
-    ``obs="image"`` the suite's image dataset."""
+    An ``algo`` that contrasts failures gets the suite's ``failures_dataset`` where it has one
+    (e.g. relabelled failures); ``obs="image"`` the suite's image dataset."""
     suite = suite.for_obs(obs)
     if suite.collect is not None and collect_missing:
         suite.collect(task)  # returns at once when the dataset is cached
-    if algo == "cpl" and suite.cpl_dataset is not None:
-        return suite.cpl_dataset(task)
+    if algo is not None and get_algorithm(algo).needs_failures and suite.failures_dataset:
+        return suite.failures_dataset(task)
     return suite.load_dataset(task)
 
 
@@ -96,11 +96,11 @@ def train_run(
         previous = json.loads(finished.read_text())
         if previous["config"] == config.to_params() and previous["steps"] == config.steps:
             return previous  # this exact run already finished
-    checkpoint = out / CHECKPOINT
+    checkpoint = out / CHECKPOINT_NAME
     resume_step: int | None = None
     started = time.perf_counter()
     dataset = dataset or load_dataset(suite, task, algo=config.algo, obs=config.obs)
-    trainer = Trainer(config, dataset, device=device)
+    trainer = Trainer.create(config, dataset, device=device)
     if checkpoint.exists():
         try:
             trainer.load(checkpoint)
@@ -140,15 +140,15 @@ def evaluate_saved_run(run_dir: str | Path, *, episodes: int | None = None,
 
     device = resolve_device(device)
     run_dir = Path(run_dir)
-    if not (run_dir / RESULT).exists() or not (run_dir / CHECKPOINT).exists():
-        raise PreforlError(f"{run_dir} holds no finished run ({RESULT} and {CHECKPOINT}); pass "
+    if not (run_dir / RESULT).exists() or not (run_dir / CHECKPOINT_NAME).exists():
+        raise PreforlError(f"{run_dir} holds no finished run ({RESULT} and {CHECKPOINT_NAME}); pass "
                            f"the --out directory of a `train` run")
     result = json.loads((run_dir / RESULT).read_text())
     suite = get_suite(result["suite"])
     config = TrainConfig.from_values(result["config"])
     if episodes is not None:
         config = config.replace(eval_episodes=episodes)
-    state = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=False)
+    state = torch.load(run_dir / CHECKPOINT_NAME, map_location="cpu", weights_only=False)
     policy = MLPPolicy(**state["policy_init"])
     policy.load_state_dict(state["policy"])
     return evaluator(suite, result["task"], config, LocalExecutor(device))(policy.eval())

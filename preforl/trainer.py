@@ -1,8 +1,8 @@
 """One training run: config + dataset -> fitted policy, metrics and checkpoints.
 
-Implements Algorithm 1 (PREFORL, loss eq. 6), the CPL baseline (eq. 3 with D- negatives) and
-BC (maximum likelihood on D+; MSE under ``fixed_var``). The trainer knows nothing of Ray or
-MLflow: it writes to a ``Logger`` and calls an optional ``evaluate(policy) -> metrics``.
+The loop of Algorithm 1: sample pairs, one policy pass, the algorithm's loss (``preforl.algorithms``:
+PREFORL, CPL, BC), one Adam step. The trainer knows nothing of Ray or MLflow: it writes to a
+``Logger`` and calls an optional ``evaluate(policy) -> metrics``.
 
 A checkpoint holds the policy, the optimizer, the step and every RNG state, so a run stopped
 at step N and resumed reproduces the uninterrupted run exactly (bit for bit on CPU in fp32).
@@ -17,29 +17,24 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from tqdm import tqdm
 
+from preforl.algorithms import Algorithm, StepTerms, get_algorithm
 from preforl.config import TrainConfig
 from preforl.data.trajectories import TrajectoryDataset
 from preforl.errors import ConfigError, PreforlError
 from preforl.logger import Logger, NullLogger
 from preforl.loss import pair_logits
 from preforl.pairs import PairBatch, PairSampler
-from preforl.policy import MLPPolicy, log_prob, policy_std
-from preforl.resnet import load_imagenet_weights
+from preforl.policy import MLPPolicy, build_policy, log_prob
 from preforl.seeding import rng_state, seed_everything, set_rng_state
 
+__all__ = ["CHECKPOINT_NAME", "Evaluate", "Trainer", "resolve_device"]
+
 Evaluate = Callable[[MLPPolicy], dict[str, float]]
+CHECKPOINT_NAME = "checkpoint.pt"  # a run directory's (and a Tune checkpoint's) checkpoint file
 # Fields a resumed run may change: they say how long and how often, not what is learned.
 SCHEDULE_FIELDS = ("steps", "eval_every", "eval_episodes", "log_every", "checkpoint_every")
-
-
-def policy_inputs(batch: PairBatch) -> torch.Tensor:
-    """What the policy's one forward pass sees: the positive states, then (CPL) the negatives'."""
-    if batch.neg_states is None:
-        return batch.states
-    return torch.cat([batch.states, batch.neg_states])
 
 
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
@@ -65,37 +60,45 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
 
 
 class Trainer:
+    """Fits ``policy`` with ``optimizer`` on the pairs ``sampler`` draws, minimising
+    ``algorithm``'s loss. ``Trainer.create`` builds all four from a config."""
+
     def __init__(
         self,
         config: TrainConfig,
-        dataset: TrajectoryDataset,
+        sampler: PairSampler,
+        policy: MLPPolicy,
+        optimizer: torch.optim.Optimizer,
+        algorithm: Algorithm,
         *,
         logger: Logger | None = None,
-        device: str | torch.device = "auto",
     ) -> None:
         self.config = config
-        self.dataset = dataset
+        self.sampler = sampler
+        self.policy = policy
+        self.optimizer = optimizer
+        self.algorithm = algorithm
         self.logger = logger or NullLogger()
-        self.device = resolve_device(device)
-        seed_everything(config.seed)
-        # First: it checks that the data suits the config (e.g. frames for obs=image).
-        self.sampler = PairSampler(dataset, config, device=self.device,
-                                   setup_seed=config.seed + 1_000_003)
-        image = config.obs == "image"
-        self.policy = MLPPolicy(
-            0 if image else dataset.obs_dim, dataset.act_dim, config.hidden, kind=config.policy,
-            action_low=dataset.action_low, action_high=dataset.action_high,
-            encoder=config.encoder if image else None,
-            image_size=dataset.images.shape[1] if image else 84,
-        )
-        if image and config.encoder == "resnet50" and config.pretrained:
-            load_imagenet_weights(self.policy.encoder.trunk)
-        self.policy.to(self.device)
-        # fused: one kernel for the whole update (on CPU too), instead of ~10 passes per tensor
-        self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=config.lr, fused=True)
+        self.device = sampler.device
         self.generator = torch.Generator().manual_seed(config.seed)
         self.noise = torch.Generator(device=self.device).manual_seed(config.seed + 1)
         self.step = 0
+
+    @classmethod
+    def create(cls, config: TrainConfig, dataset: TrajectoryDataset, *,
+               logger: Logger | None = None, device: str | torch.device = "auto") -> Trainer:
+        """The run ``config`` describes, seeded: its algorithm, pair sampler, policy and
+        optimizer, on ``device`` (auto: a GPU if torch sees one)."""
+        device = resolve_device(device)
+        seed_everything(config.seed)
+        algorithm = get_algorithm(config.algo)
+        # First: it checks that the data suits the config (e.g. frames for obs=image).
+        sampler = PairSampler(dataset, config, algorithm, device=device,
+                              setup_seed=config.seed + 1_000_003)
+        policy = build_policy(config, dataset).to(device)
+        # fused: one kernel for the whole update (on CPU too), instead of ~10 passes per tensor
+        optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr, fused=True)
+        return cls(config, sampler, policy, optimizer, algorithm, logger=logger)
 
     # -- one gradient step ------------------------------------------------------------------
     def train_step(self) -> dict[str, torch.Tensor]:
@@ -103,7 +106,7 @@ class Trainer:
         batch = self.sampler.sample(self.generator, self.noise)
         self.optimizer.zero_grad(set_to_none=True)
         chunk = self.config.encoder_chunk
-        frames = policy_inputs(batch) if self.policy.encoder is not None and chunk else None
+        frames = batch.policy_inputs if self.policy.encoder is not None and chunk else None
         if frames is not None and chunk < frames.shape[:-3].numel():
             metrics = self._chunked_backward(batch, frames, chunk)
         else:
@@ -147,11 +150,11 @@ class Trainer:
     def loss(self, batch: PairBatch, features: torch.Tensor | None = None
              ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The step's loss and metrics; ``features`` = the encoder's output for
-        ``policy_inputs(batch)`` when it was computed apart (``_chunked_backward``)."""
+        ``batch.policy_inputs`` when it was computed apart (``_chunked_backward``)."""
         cfg = self.config
         with self._autocast():
             if features is None:
-                mean, log_std = self.policy(policy_inputs(batch))
+                mean, log_std = self.policy(batch.policy_inputs)
             else:
                 mean, log_std = self.policy.head(features)
         batch_size = batch.actions.shape[0]
@@ -168,31 +171,11 @@ class Trainer:
                                 log_std[batch_size:], batch.neg_actions[:, 0]).unsqueeze(1)
         s_pos, s_neg, logits = pair_logits(logp_pos, logp_neg, alpha=cfg.alpha, gamma=cfg.gamma,
                                            lam=cfg.lam, mask=batch.mask, neg_mask=batch.neg_mask)
-        mask = batch.mask.float()
-        steps = mask.sum()
-        bc_loss = -(logp_pos * mask).sum() / steps
-        pair_loss = F.softplus(-logits).mean()
-        if cfg.algo == "bc":
-            loss = bc_loss
-        else:
-            loss = pair_loss + cfg.bc_coeff * bc_loss if cfg.bc_coeff else pair_loss
-        with torch.no_grad():
-            squared_error = ((pos_mean - batch.actions) ** 2).mean(-1)
-            std = policy_std(pos_log_std).to(mask.device)
-            if std.dim():
-                std = (std.mean(-1) * mask).sum() / steps
-            metrics = {
-                "train/loss": loss.detach(),
-                "train/pair_loss": pair_loss.detach(),
-                "train/bc_loss": bc_loss.detach(),
-                "train/accuracy": (logits > 0).float().mean(),
-                "train/s_pos": s_pos.mean(),
-                "train/s_neg": s_neg.mean(),
-                "train/pair_weight": torch.sigmoid(-logits).mean(),
-                "train/action_mse": (squared_error * mask).sum() / steps,
-                "train/policy_std": std,
-            }
-        return loss, metrics
+        terms = StepTerms(logp_pos=logp_pos, s_pos=s_pos, s_neg=s_neg, logits=logits,
+                          mask=batch.mask, pos_mean=pos_mean, pos_log_std=pos_log_std,
+                          actions=batch.actions)
+        loss = self.algorithm.loss(terms, cfg)
+        return loss, self.algorithm.metrics(terms, loss)
 
     def _autocast(self) -> Any:
         if self.config.precision == "bf16":
@@ -251,7 +234,7 @@ class Trainer:
     def _out_of_memory_message(self, error: torch.OutOfMemoryError) -> str:
         cfg = self.config
         if cfg.obs == "image":
-            frames = cfg.batch_size * cfg.k * (2 if cfg.algo == "cpl" else 1)
+            frames = cfg.batch_size * cfg.k * (2 if self.sampler.negatives.own_states else 1)
             fix = (f"set encoder_chunk to encode fewer of the step's {frames} frames at a time "
                    f"(e.g. --set encoder_chunk=400; see the README's image section), or lower "
                    f"batch_size")

@@ -19,10 +19,12 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from preforl.config import ALGOS, at_least, parse_assignments  # noqa: E402
+from preforl.algorithms import ALGORITHMS  # noqa: E402
+from preforl.catalog import PROFILES, SUITES  # noqa: E402
+from preforl.config import at_least, parse_assignments  # noqa: E402
 from preforl.data.minari_store import datasets_root  # noqa: E402
 from preforl.errors import ConfigError, DatasetError, PreforlError  # noqa: E402
-from preforl.suites import PROFILES, SUITES, Suite, get_suite  # noqa: E402
+from preforl.suites import Suite, get_suite  # noqa: E402
 from sweeps.space import (  # noqa: E402
     ABLATIONS,
     DEFAULT_SEEDS,
@@ -50,9 +52,9 @@ def run_sweep(args: argparse.Namespace, trainable: Any = None) -> int:
              list(QUICK_TASKS.get(suite.name, suite.tasks[:2])) if args.profile == "quick"
              else list(suite.tasks))
     algos = (args.algos or ("preforl,bc" if args.ablation == "none" else "preforl")).split(",")
-    unknown = [a for a in algos if a not in ALGOS]
+    unknown = [a for a in algos if a not in ALGORITHMS]
     if unknown:
-        raise ConfigError(f"unknown algo {', '.join(unknown)}; valid: {', '.join(ALGOS)}")
+        raise ConfigError(f"unknown algo {', '.join(unknown)}; valid: {', '.join(ALGORITHMS)}")
     trials = expand_trials(
         suite, tasks=tasks, algos=algos, seeds=DEFAULT_SEEDS[args.profile] if args.seeds is None
         else args.seeds, profile=args.profile, ablation=args.ablation,

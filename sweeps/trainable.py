@@ -20,32 +20,22 @@ from ray import tune
 
 from preforl.data import minari_store
 from preforl.evaluate import LocalExecutor
+from preforl.logger import NullLogger
 from preforl.run import evaluator, load_dataset
 from preforl.suites import get_suite
-from preforl.trainer import Trainer
+from preforl.trainer import CHECKPOINT_NAME, Trainer
 from sweeps.executor import RayExecutor
 from sweeps.space import TrialSpec
 
-CHECKPOINT_FILE = "checkpoint.pt"
 
-
-class HistoryLogger:
+class HistoryLogger(NullLogger):
     """Buffers train/eval metrics until the next report."""
 
     def __init__(self) -> None:
         self.points: list[dict[str, Any]] = []
 
-    def log_params(self, params: dict[str, Any]) -> None:
-        pass
-
     def log_metrics(self, metrics: dict[str, float], step: int) -> None:
         self.points.append({"step": step, **metrics})
-
-    def log_artifact(self, path: str | Path) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
 
     def drain(self) -> list[dict[str, Any]]:
         points, self.points = self.points, []
@@ -60,11 +50,11 @@ def train_trial(trial: dict[str, Any]) -> None:
     suite = get_suite(spec.suite)
     config = spec.config(suite)
     dataset = load_dataset(suite, spec.task, algo=config.algo, obs=config.obs)  # on the training node
-    trainer = Trainer(config, dataset, logger=HistoryLogger())
+    trainer = Trainer.create(config, dataset, logger=HistoryLogger())
     checkpoint = tune.get_checkpoint()
     if checkpoint:
         with checkpoint.as_directory() as folder:
-            trainer.load(Path(folder) / CHECKPOINT_FILE)
+            trainer.load(Path(folder) / CHECKPOINT_NAME)
     evaluate = None
     if config.eval_episodes:  # one job in this process (on the trial's device), one per worker
         executor = (RayExecutor(local_device=trainer.device) if eval_workers
@@ -87,7 +77,7 @@ def train_trial(trial: dict[str, Any]) -> None:
             metrics.update(trainer.run_evaluation(evaluate))
             timing["eval_seconds"] = time.perf_counter() - started - timing["train_seconds"]
         with tempfile.TemporaryDirectory() as folder:
-            trainer.save(Path(folder) / CHECKPOINT_FILE)
+            trainer.save(Path(folder) / CHECKPOINT_NAME)
             tune.report({**metrics, **info, **timing, "step": trainer.step,
                          "history": trainer.logger.drain()},
                         checkpoint=tune.Checkpoint.from_directory(folder))

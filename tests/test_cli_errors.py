@@ -93,8 +93,8 @@ def test_unwritable_output_directory(capsys, tmp_path):
 def _suite_with_data(monkeypatch, episodes):
     dataset = lambda task: TrajectoryDataset.from_episodes(  # noqa: E731
         episodes, -np.ones(2), np.ones(2), "test/bad-v0")
-    patched = dataclasses.replace(suites.SUITES["metaworld"], load_dataset=dataset, collect=None)
-    monkeypatch.setitem(suites.SUITES, "metaworld", patched)
+    patched = dataclasses.replace(suites.get_suite("metaworld"), load_dataset=dataset, collect=None)
+    monkeypatch.setitem(suites.LOADED, "metaworld", patched)
 
 
 def test_dataset_without_successful_trajectory(capsys, monkeypatch, tmp_path):
@@ -125,8 +125,8 @@ def test_missing_gpu_fails_before_any_data_is_made(capsys, monkeypatch, tmp_path
     def no_data(task):
         raise AssertionError("a dataset was loaded")
 
-    patched = dataclasses.replace(suites.SUITES["metaworld"], load_dataset=no_data, collect=None)
-    monkeypatch.setitem(suites.SUITES, "metaworld", patched)
+    patched = dataclasses.replace(suites.get_suite("metaworld"), load_dataset=no_data, collect=None)
+    monkeypatch.setitem(suites.LOADED, "metaworld", patched)
     fails([*TRAIN, "--device", "cuda", "--out", str(tmp_path / "run")], capsys,
           "--device cuda: torch sees no CUDA GPU", "--device cpu")
     assert not (tmp_path / "run").exists()

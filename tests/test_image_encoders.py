@@ -152,7 +152,7 @@ def test_imagenet_weights_load_strictly_from_the_torch_cache_or_the_explicit_pat
 def test_missing_weights_name_the_file_the_url_and_the_opt_out(tmp_path):
     config = TrainConfig(**{**IMAGE, "encoder": "resnet50", "pretrained": True})
     with pytest.raises(PreforlError) as err:
-        Trainer(config, image_dataset(), device="cpu")
+        Trainer.create(config, image_dataset(), device="cpu")
     message = str(err.value)
     for fragment in (str(tmp_path / "torch" / "hub" / "checkpoints" / "resnet50-11ad3fa6.pth"),
                      "https://download.pytorch.org/models/resnet50-11ad3fa6.pth",
@@ -165,7 +165,7 @@ def test_missing_weights_name_the_file_the_url_and_the_opt_out(tmp_path):
 def test_image_policy_trains_its_encoder(encoder, precision):
     small = dict(batch_size=2, k=2) if encoder == "resnet50" else {}  # 4 frames: CPU time
     config = TrainConfig(**{**IMAGE, **small}, encoder=encoder, precision=precision)
-    trainer = Trainer(config, image_dataset(), device="cpu")
+    trainer = Trainer.create(config, image_dataset(), device="cpu")
     before = {name: p.detach().clone() for name, p in trainer.policy.encoder.named_parameters()}
     assert all(p.requires_grad for p in trainer.policy.encoder.parameters())  # not frozen
     metrics = [trainer.train_step() for _ in range(2 if encoder == "conv" else 1)]
@@ -176,7 +176,7 @@ def test_image_policy_trains_its_encoder(encoder, precision):
 
 
 def test_each_positive_frame_is_encoded_once_per_step():
-    trainer = Trainer(TrainConfig(**IMAGE, operators="action+state"), image_dataset(),
+    trainer = Trainer.create(TrainConfig(**IMAGE, operators="action+state"), image_dataset(),
                       device="cpu")
     seen = []
     trainer.policy.encoder.trunk.register_forward_hook(lambda m, i, o: seen.append(i[0].shape))
@@ -190,7 +190,7 @@ def test_each_positive_frame_is_encoded_once_per_step():
 def test_shared_encoding_matches_encoding_every_negative_separately():
     torch.manual_seed(0)
     config = TrainConfig(**IMAGE, operators="action+state", lam=0.7)
-    trainer = Trainer(config, image_dataset(), device="cpu")
+    trainer = Trainer.create(config, image_dataset(), device="cpu")
     policy = trainer.policy
     batch = trainer.sampler.sample(torch.Generator().manual_seed(0),
                                    torch.Generator().manual_seed(1))
@@ -212,7 +212,7 @@ def test_shared_encoding_matches_encoding_every_negative_separately():
 def _one_step(config, data, chunk_reference=0):
     """One step's gradients and buffers; with ``chunk_reference`` the encoder's trunk encodes
     that many frames per forward pass inside one ordinary autograd graph (the reference)."""
-    trainer = Trainer(config, data, device="cpu")
+    trainer = Trainer.create(config, data, device="cpu")
     if chunk_reference:
         trunk = trainer.policy.encoder.trunk
         whole = trunk.forward
@@ -248,7 +248,7 @@ def test_chunked_encoding_gives_the_gradients_of_encoding_each_chunk_in_its_own_
 
 def test_chunked_encoding_bounds_each_encoder_pass_and_trains_in_bf16():
     config = TrainConfig(**IMAGE, encoder_chunk=5, precision="bf16")  # 12 frames per step
-    trainer = Trainer(config, image_dataset(), device="cpu")
+    trainer = Trainer.create(config, image_dataset(), device="cpu")
     seen = []
     trainer.policy.encoder.trunk.register_forward_hook(
         lambda m, i, o: seen.append((i[0].shape[0], torch.is_grad_enabled())))
@@ -262,7 +262,7 @@ def test_chunked_encoding_bounds_each_encoder_pass_and_trains_in_bf16():
 
 
 def test_running_out_of_memory_names_encoder_chunk(monkeypatch):
-    trainer = Trainer(TrainConfig(**IMAGE, steps=2), image_dataset(), device="cpu")
+    trainer = Trainer.create(TrainConfig(**IMAGE, steps=2), image_dataset(), device="cpu")
 
     def out_of_memory():
         raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 38.00 GiB")
@@ -279,19 +279,19 @@ def test_running_out_of_memory_names_encoder_chunk(monkeypatch):
 def test_image_run_resumes_bit_identically(tmp_path):
     data = image_dataset()
     config = TrainConfig(**{**IMAGE, "steps": 6, "checkpoint_every": 0})
-    straight = Trainer(config, data, device="cpu")
+    straight = Trainer.create(config, data, device="cpu")
     straight.fit()
-    first = Trainer(config.replace(steps=3), data, device="cpu")
+    first = Trainer.create(config.replace(steps=3), data, device="cpu")
     first.fit(checkpoint_path=tmp_path / "ckpt.pt")
     state = torch.load(tmp_path / "ckpt.pt", weights_only=False)
     assert state["config"]["obs"] == "image" and state["policy_init"]["encoder"] == "conv"
-    resumed = Trainer(config, data, device="cpu")
+    resumed = Trainer.create(config, data, device="cpu")
     resumed.load(tmp_path / "ckpt.pt")
     resumed.fit()
     for (name, a), b in zip(straight.policy.state_dict().items(),
                             resumed.policy.state_dict().values(), strict=True):
         assert torch.equal(a, b), name
-    other = Trainer(config.replace(encoder="resnet50"), data, device="cpu")
+    other = Trainer.create(config.replace(encoder="resnet50"), data, device="cpu")
     with pytest.raises(ValueError, match="encoder"):
         other.load(tmp_path / "ckpt.pt")
 
@@ -301,7 +301,7 @@ def test_image_config_round_trips_and_needs_frames():
     assert TrainConfig.from_values(config.to_params()) == config
     assert TrainConfig.from_values({"obs": "image", "pretrained": "false"}).pretrained is False
     with pytest.raises(DatasetError, match="obs=image needs a dataset of rendered frames"):
-        Trainer(TrainConfig(**IMAGE), make_toy_dataset(), device="cpu")
+        Trainer.create(TrainConfig(**IMAGE), make_toy_dataset(), device="cpu")
 
 
 def test_metaworld_image_profiles_follow_table_11():

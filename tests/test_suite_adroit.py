@@ -9,6 +9,7 @@ import pytest
 
 from preforl import suites
 from preforl.__main__ import main
+from preforl.catalog import ADROIT_ENVS
 from preforl.data import adroit, d4rl
 from preforl.evaluate import EpisodeRecord
 from tests.conftest import assert_matches_one_env_loop
@@ -88,7 +89,7 @@ def test_dataset_split_and_env_spaces(root):
     env.close()
 
 
-@pytest.mark.parametrize("env", adroit.ENVS)
+@pytest.mark.parametrize("env", ADROIT_ENVS)
 def test_evaluation_env_is_the_datasets_own(root, env):
     rollout_dataset(f"D4RL/{env}/cloned-v2", adroit.ENV_IDS[env], episodes=2, steps=5,
                     env_kwargs={"reward_type": "sparse"}, success_episodes=(0,))

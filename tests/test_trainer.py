@@ -15,7 +15,7 @@ SMALL = dict(hidden=(64, 64), batch_size=16, k=20, window=40, lr=1e-3, log_every
 
 
 def run(dataset, steps, **values):
-    trainer = Trainer(TrainConfig(steps=steps, **{**SMALL, **values}), dataset, device="cpu")
+    trainer = Trainer.create(TrainConfig(steps=steps, **{**SMALL, **values}), dataset, device="cpu")
     first = trainer.train_step()
     history = [first]
     while trainer.step < steps:
@@ -51,11 +51,11 @@ def test_cpl_contrasts_failures_and_needs_them(toy_dataset):
     assert mean_of(history, "train/accuracy") > 0.9
     only_success = make_toy_dataset(n_failure=0)
     with pytest.raises(DatasetError, match="no.*failed|none"):
-        Trainer(TrainConfig(algo="cpl", **SMALL), only_success, device="cpu")
+        Trainer.create(TrainConfig(algo="cpl", **SMALL), only_success, device="cpu")
 
 
 def test_one_network_pass_serves_every_negative(toy_dataset):
-    trainer = Trainer(TrainConfig(operators="action+state", **SMALL), toy_dataset, device="cpu")
+    trainer = Trainer.create(TrainConfig(operators="action+state", **SMALL), toy_dataset, device="cpu")
     seen = []
     trainer.policy.net.register_forward_hook(lambda m, i, o: seen.append(i[0].shape))
     trainer.train_step()
@@ -63,14 +63,15 @@ def test_one_network_pass_serves_every_negative(toy_dataset):
 
 
 def test_state_negatives_come_from_the_neighbour_table(toy_dataset):
-    trainer = Trainer(TrainConfig(operators="state", **SMALL), toy_dataset, device="cpu")
+    trainer = Trainer.create(TrainConfig(operators="state", **SMALL), toy_dataset, device="cpu")
     sampler = trainer.sampler
+    negatives = sampler.negatives
     batch = sampler.sample(torch.Generator().manual_seed(0), torch.Generator().manual_seed(1))
     assert batch.neg_actions.shape == (16, 1, 20, toy_dataset.act_dim)
     # Failures act at random, so most expert states find a lower-reward neighbour.
-    assert sampler.state_found.float().mean() > 0.5
+    assert negatives.state_found.float().mean() > 0.5
     pool_actions = toy_dataset.actions[toy_dataset.rows(toy_dataset.negative)]
-    found = sampler.state_found[sampler.slot[torch.arange(len(toy_dataset.actions))]
+    found = negatives.state_found[negatives.slot[torch.arange(len(toy_dataset.actions))]
                                 .clamp(min=0)]
     assert found.any()
     flat = batch.neg_actions[:, 0].reshape(-1, toy_dataset.act_dim)
@@ -79,12 +80,12 @@ def test_state_negatives_come_from_the_neighbour_table(toy_dataset):
 
 
 def test_finite_ratio_reuses_a_fixed_set_of_copies(toy_dataset):
-    trainer = Trainer(TrainConfig(ratio=1, **SMALL), toy_dataset, device="cpu")
+    trainer = Trainer.create(TrainConfig(ratio=1, **SMALL), toy_dataset, device="cpu")
     g = torch.Generator().manual_seed(0)
     a = trainer.sampler.sample(g, torch.Generator().manual_seed(1))
     b = trainer.sampler.sample(torch.Generator().manual_seed(0), torch.Generator().manual_seed(2))
     assert torch.equal(a.neg_actions, b.neg_actions)  # same rows -> the same single copy
-    fresh = Trainer(TrainConfig(ratio=math.inf, **SMALL), toy_dataset, device="cpu").sampler
+    fresh = Trainer.create(TrainConfig(ratio=math.inf, **SMALL), toy_dataset, device="cpu").sampler
     c = fresh.sample(torch.Generator().manual_seed(0), torch.Generator().manual_seed(1))
     d = fresh.sample(torch.Generator().manual_seed(0), torch.Generator().manual_seed(2))
     assert torch.equal(c.actions, d.actions) and not torch.equal(c.neg_actions, d.neg_actions)
@@ -102,13 +103,13 @@ def test_bf16_trains(toy_dataset):
 def test_resume_is_bit_identical(tmp_path, values):
     dataset = make_toy_dataset(short_every=4)
     config = TrainConfig(steps=30, checkpoint_every=0, **{**SMALL, **values})
-    straight = Trainer(config, dataset, device="cpu")
+    straight = Trainer.create(config, dataset, device="cpu")
     straight.fit()
 
-    first = Trainer(config.replace(steps=12), dataset, device="cpu")
+    first = Trainer.create(config.replace(steps=12), dataset, device="cpu")
     first.fit(checkpoint_path=tmp_path / "ckpt.pt")
     torch.manual_seed(1234)  # disturb global RNGs: the checkpoint must restore them
-    resumed = Trainer(config, dataset, device="cpu")
+    resumed = Trainer.create(config, dataset, device="cpu")
     resumed.load(tmp_path / "ckpt.pt")
     assert resumed.step == 12
     resumed.fit()
@@ -121,8 +122,8 @@ def test_resume_is_bit_identical(tmp_path, values):
 
 
 def test_checkpoint_from_other_hyperparameters_is_refused(tmp_path, toy_dataset):
-    trainer = Trainer(TrainConfig(steps=2, **SMALL), toy_dataset, device="cpu")
+    trainer = Trainer.create(TrainConfig(steps=2, **SMALL), toy_dataset, device="cpu")
     trainer.fit(checkpoint_path=tmp_path / "ckpt.pt")
-    other = Trainer(TrainConfig(steps=2, **{**SMALL, "lam": 1.0}), toy_dataset, device="cpu")
+    other = Trainer.create(TrainConfig(steps=2, **{**SMALL, "lam": 1.0}), toy_dataset, device="cpu")
     with pytest.raises(ValueError, match="lam"):
         other.load(tmp_path / "ckpt.pt")

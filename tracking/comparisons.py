@@ -7,7 +7,7 @@ from __future__ import annotations
 from collections import defaultdict
 from dataclasses import dataclass
 
-from preforl.suites import get_suite
+from preforl.catalog import get_spec
 from tracking.results import RunResult
 from tracking.stats import compare
 from tracking.tables import PAPER_NAMES, TABLES
@@ -42,7 +42,7 @@ def build_comparisons(results: list[RunResult], *, reps: int = 2000, seed: int =
             for algo, setting in sorted(k for k in scores if k[0] == "preforl"):
                 ours = scores[(algo, setting)]
                 theirs = scores.get((baseline, setting)) or scores.get((baseline, ""), {})
-                common = [t for t in get_suite(spec.suite).tasks if t in ours and t in theirs]
+                common = [t for t in get_spec(spec.suite).tasks if t in ours and t in theirs]
                 if not common:
                     continue
                 found = compare({t: ours[t] for t in common}, {t: theirs[t] for t in common},

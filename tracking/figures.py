@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from preforl.suites import get_suite
+from preforl.catalog import get_spec
 from tracking.results import RunResult
 from tracking.tables import PAPER_NAMES, mean_std
 
@@ -27,7 +27,7 @@ def training_curves(results: list[RunResult], suite: str, path: Path) -> Path | 
     runs = [r for r in results if r.suite == suite and r.ablation == "none"]
     if not runs:
         return None
-    tasks = [t for t in get_suite(suite).tasks if any(r.task == t for r in runs)]
+    tasks = [t for t in get_spec(suite).tasks if any(r.task == t for r in runs)]
     fig, axes = _grid(len(tasks))
     for ax, task in zip(axes, tasks, strict=False):
         groups: dict[tuple[str, str], list[RunResult]] = defaultdict(list)
@@ -62,7 +62,7 @@ def sigma_effect(results: list[RunResult], path: Path) -> Path | None:
     fig, axes = _grid(len(suites), columns=2)
     for ax, suite in zip(axes, suites, strict=False):
         sigmas = sorted({float(r.params["sigma"]) for r in runs if r.suite == suite})
-        for task in [t for t in get_suite(suite).tasks if any(r.task == t for r in runs)]:
+        for task in [t for t in get_spec(suite).tasks if any(r.task == t for r in runs)]:
             points = defaultdict(list)
             for run in runs:
                 if run.suite == suite and run.task == task:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from preforl.suites import get_suite
+from preforl.catalog import get_spec
 from tracking.paper import PaperCell, table_cells
 from tracking.results import RunResult
 
@@ -123,7 +123,7 @@ def build_table(spec: TableSpec, results: list[RunResult]) -> Table | None:
             for p in paper:
                 if _paper_key(spec, p) == column.key:
                     cells[(p.task, column)] = Cell(p.mean, p.std, 0)
-    order = get_suite(spec.suite).tasks
+    order = get_spec(spec.suite).tasks
     present = {task for task, _ in cells}
     tasks = tuple(t for t in order if t in present) + tuple(sorted(present - set(order)))
     return Table(spec, tasks, tuple(columns), _embolden(cells, tasks, columns), len(runs))

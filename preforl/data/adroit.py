@@ -27,22 +27,19 @@ returns here are higher than D4RL's envs would give by 0.2 * the summed distance
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any
 
 import gymnasium as gym
-import numpy as np
 
+from preforl.catalog import ADROIT_TASKS as TASKS
 from preforl.data import d4rl
-from preforl.data.minari_store import load_trajectories
+from preforl.data.minari_store import SuccessRule, load_trajectories, success_from_infos_or_return
 from preforl.data.trajectories import DatasetError, TrajectoryDataset
 from preforl.evaluate import EpisodeRecord
+from preforl.scoring import episode_summary
 
-ENVS = ("pen", "door", "hammer", "relocate")
-KINDS = ("human", "cloned", "expert")
-TASKS: tuple[str, ...] = tuple(f"{env}-{kind}" for env in ENVS for kind in KINDS)  # Table 1
 ENV_IDS = {"pen": "AdroitHandPen-v1", "door": "AdroitHandDoor-v1",
            "hammer": "AdroitHandHammer-v1", "relocate": "AdroitHandRelocate-v1"}
-D4RL_REF_SCORES = {  # D4RL infos.py (min = random policy, max = expert), see REFERENCE.md
+D4RL_REF_SCORES = {  # D4RL infos.py (min = random policy, max = expert), docs/architecture.md, "Scores"
     "pen": (96.262799, 3076.8331017826877),
     "door": (-56.512833, 2880.5693087298737),
     "hammer": (-274.856578, 12794.134825156867),
@@ -68,18 +65,10 @@ def reference_scores(task: str) -> tuple[float, float]:
     return d4rl.reference_scores(dataset_id(task), D4RL_REF_SCORES[split(task)[0]])
 
 
-def success_rule(task: str) -> Callable[[Any], bool]:
+def success_rule(task: str) -> SuccessRule:
     """The D+ rule of the module docstring for one Minari episode."""
     low, high = reference_scores(task)
-    eta = (low + high) / 2
-
-    def rule(episode: Any) -> bool:
-        infos = episode.infos or {}
-        if "success" in infos:
-            return bool(np.any(np.asarray(infos["success"])))
-        return float(np.sum(episode.rewards)) > eta
-
-    return rule
+    return success_from_infos_or_return((low + high) / 2)
 
 
 def load(task: str) -> TrajectoryDataset:
@@ -96,12 +85,9 @@ def env_factory(task: str) -> Callable[[], gym.Env]:
 
 def score(task: str, records: Sequence[EpisodeRecord]) -> dict[str, float]:
     """Headline = D4RL normalized score of the mean return (see the module docstring)."""
+    summary = episode_summary(records)
     if not records:
-        nan = float("nan")
-        return {"score": nan, "success_rate": nan, "return_mean": nan, "episodes": 0.0}
+        return {"score": float("nan"), **summary}
     low, high = reference_scores(task)
     returns = [r.episode_return for r in records]
-    return {"score": d4rl.normalized_score(returns, low, high),
-            "success_rate": float(np.mean([r.success for r in records])),
-            "return_mean": float(np.mean(returns)), "episodes": float(len(records))}
-
+    return {"score": d4rl.normalized_score(returns, low, high), **summary}

@@ -19,16 +19,14 @@ score unchanged. The time limit is the env's (700 steps for umaze, 1000 for larg
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
 
 import gymnasium as gym
-import numpy as np
 
+from preforl.catalog import ANTMAZE_TASKS as TASKS
 from preforl.data import d4rl
-from preforl.data.minari_store import load_trajectories
+from preforl.data.minari_store import load_trajectories, success_from_infos_or_return
 from preforl.data.trajectories import DatasetError, TrajectoryDataset
 
-TASKS: tuple[str, ...] = ("umaze-diverse", "large-play", "large-diverse")  # Table 9
 ENV_IDS = {"umaze-diverse": "AntMaze_UMaze-v4", "large-play": "AntMaze_Large-v4",
            "large-diverse": "AntMaze_Large_Diverse_GR-v4"}  # Minari's generation envs
 
@@ -39,12 +37,7 @@ def dataset_id(task: str) -> str:
     return f"D4RL/antmaze/{task}-v2"
 
 
-def success_rule(episode: Any) -> bool:
-    """D+ rule of the module docstring for one Minari episode."""
-    infos = episode.infos or {}
-    if "success" in infos:
-        return bool(np.any(np.asarray(infos["success"])))
-    return float(np.sum(episode.rewards)) > 0.0
+success_rule = success_from_infos_or_return(0.0)  # the D+ rule of the module docstring
 
 
 def load(task: str) -> TrajectoryDataset:

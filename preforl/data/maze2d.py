@@ -59,6 +59,7 @@ import gymnasium_robotics
 import numpy as np
 from tqdm.auto import tqdm
 
+from preforl.catalog import MAZE2D_TASKS as TASKS
 from preforl.data.maze_planner import KD, KP, SWITCH_RADIUS, Cell, MazePlanner, WaypointController
 from preforl.data.minari_store import MinariEpisode as EpisodeRecord
 from preforl.data.minari_store import (
@@ -73,7 +74,6 @@ from preforl.data.trajectories import DatasetError, Episode, TrajectoryDataset
 
 gym.register_envs(gymnasium_robotics)
 
-TASKS: tuple[str, ...] = ("umaze", "medium", "large")
 ENV_IDS = {"umaze": "PointMaze_UMaze-v3", "medium": "PointMaze_Medium-v3",
            "large": "PointMaze_Large-v3"}
 MAX_EPISODE_STEPS = {"umaze": 300, "medium": 600, "large": 800}

@@ -53,6 +53,7 @@ import numpy as np
 from metaworld.policies import ENV_POLICY_MAP
 from tqdm.auto import tqdm
 
+from preforl.catalog import METAWORLD_TASKS as TASKS
 from preforl.data.episode_stash import EpisodeStash
 from preforl.data.minari_store import MinariEpisode as EpisodeRecord
 from preforl.data.minari_store import (
@@ -74,11 +75,6 @@ DEMO_SEED_BASE = 0
 CAMERA = "corner2"
 RENDER_KWARGS = {"render_mode": "rgb_array", "camera_name": CAMERA, "width": IMAGE_SIZE,
                  "height": IMAGE_SIZE}
-TASKS: tuple[str, ...] = (
-    "hammer", "peg-insert-side", "peg-unplug-side", "soccer", "window-open", "sweep",
-    "disassemble", "box-close", "lever-pull", "drawer-open", "push-wall", "button-press",
-    "stick-push", "stick-pull", "pick-place-wall", "door-open",
-)
 
 
 def env_name(task: str) -> str:

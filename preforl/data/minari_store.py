@@ -283,6 +283,19 @@ def success_from_return(eta: float) -> SuccessRule:
     return rule
 
 
+def success_from_infos_or_return(eta: float) -> SuccessRule:
+    """``success_from_infos`` where the episode's infos have ``success``, else
+    ``success_from_return(eta)`` (published datasets that did not record it)."""
+    by_return = success_from_return(eta)
+
+    def rule(episode: Any) -> bool:
+        if "success" in (episode.infos or {}):
+            return success_from_infos(episode)
+        return by_return(episode)
+
+    return rule
+
+
 def _missing(dataset_id: str, missing_hint: str | None) -> DatasetError:
     fix = missing_hint or f"minari download {dataset_id}"
     return DatasetError(

@@ -28,6 +28,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from preforl.catalog import MUJOCO_TASKS as TASKS
 from preforl.data import d4rl
 from preforl.data.minari_store import (
     combine_datasets,
@@ -37,10 +38,8 @@ from preforl.data.minari_store import (
 )
 from preforl.data.trajectories import DatasetError, TrajectoryDataset
 from preforl.evaluate import EpisodeRecord
+from preforl.scoring import episode_summary
 
-ENVS = ("halfcheetah", "walker2d", "hopper")
-KINDS = ("medium", "medium-expert")
-TASKS: tuple[str, ...] = tuple(f"{env}-{kind}" for kind in KINDS for env in ENVS)  # Table 2
 ENV_IDS = {"halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5", "hopper": "Hopper-v5"}
 PERCENTILE = 75.0
 TABLE13_THRESHOLDS = {  # D4RL -v2 datasets (paper appendix H.4, Table 13)
@@ -143,8 +142,6 @@ def score(task: str, records: Sequence[EpisodeRecord]) -> dict[str, float]:
     """Headline = success % with success = episode return > the dataset's threshold."""
     threshold = return_threshold(task)
     returns = np.array([r.episode_return for r in records], dtype=np.float64)
-    success = float(np.mean(returns > threshold)) if len(returns) else float("nan")
-    return {"score": 100.0 * success, "success_rate": success,
-            "return_mean": float(returns.mean()) if len(returns) else float("nan"),
-            "episodes": float(len(records)), "return_threshold": threshold,
+    summary = episode_summary(records, success=returns > threshold)
+    return {"score": 100.0 * summary["success_rate"], **summary, "return_threshold": threshold,
             "return_threshold_table13": TABLE13_THRESHOLDS[task]}

@@ -1,0 +1,160 @@
+"""The benchmark suites as plain data: names, tasks, headline score and the paper's
+hyperparameters per profile.
+
+Nothing here imports a simulator, a dataset library or torch, so the report builder
+(``tracking/``) and the command lines read it for free; ``preforl.suites`` adds each suite's
+runtime (datasets, environments, scoring), importing that suite's simulators only when the
+suite is used.
+
+Profiles: ``paper`` is the paper's table for the suite (Table 11 for MetaWorld); ``quick`` is a
+CPU-sized variant for laptops and CI, named as such because it differs from the paper (smaller
+network, fewer steps and evaluation episodes). MetaWorld also has the paper's image setting
+(Table 4): ``--set obs=image`` selects its image profiles (paper: Table 11 with the ResNet-50
+encoder; quick: the small conv encoder).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from preforl.errors import SuiteError
+
+__all__ = ["PROFILES", "SUITES", "SuiteSpec", "get_spec"]
+
+PROFILES = ("paper", "quick")
+
+METAWORLD_TASKS: tuple[str, ...] = (  # Table 4 (door-open stands for the duplicated Soccer)
+    "hammer", "peg-insert-side", "peg-unplug-side", "soccer", "window-open", "sweep",
+    "disassemble", "box-close", "lever-pull", "drawer-open", "push-wall", "button-press",
+    "stick-push", "stick-pull", "pick-place-wall", "door-open",
+)
+MAZE2D_TASKS: tuple[str, ...] = ("umaze", "medium", "large")  # Table 3
+ADROIT_ENVS = ("pen", "door", "hammer", "relocate")
+ADROIT_KINDS = ("human", "cloned", "expert")
+ADROIT_TASKS: tuple[str, ...] = tuple(f"{env}-{kind}" for env in ADROIT_ENVS
+                                      for kind in ADROIT_KINDS)  # Table 1
+MUJOCO_ENVS = ("halfcheetah", "walker2d", "hopper")
+MUJOCO_KINDS = ("medium", "medium-expert")
+MUJOCO_TASKS: tuple[str, ...] = tuple(f"{env}-{kind}" for kind in MUJOCO_KINDS
+                                      for env in MUJOCO_ENVS)  # Table 2
+ANTMAZE_TASKS: tuple[str, ...] = ("umaze-diverse", "large-play", "large-diverse")  # Table 9
+
+
+@dataclass(frozen=True, kw_only=True)
+class SuiteSpec:
+    name: str
+    tasks: tuple[str, ...]
+    headline: str  # what eval/score means for this suite
+    profiles: Mapping[str, Mapping[str, Any]]  # profile name -> hyperparameters
+    # the profiles of the suite's image setting (obs=image), if it has one
+    image_profiles: Mapping[str, Mapping[str, Any]] | None = None
+    stop_on_success: bool = False  # episodes may end at first success without changing score
+    # Environments an evaluation job steps in lockstep, one batched policy call per step for
+    # all: more make each episode's share of the policy cheaper, but take longer to build for
+    # a process's first evaluation (benchmarks/evaluate.py; docs/benchmarks.md has the
+    # measured choice).
+    eval_envs: int = 10
+    generated: bool = False  # its datasets are generated here (``collect``), not downloaded
+
+    def check_task(self, task: str) -> None:
+        if task not in self.tasks:
+            raise SuiteError(
+                f"unknown task {task!r} for suite {self.name}; valid tasks: {', '.join(self.tasks)}"
+            )
+
+
+_METAWORLD_PAPER = {  # Table 11 on state observations (the paper's images: _METAWORLD_IMAGE_PAPER)
+    "gamma": 1.0, "alpha": 0.1, "lam": 0.5, "k": 100, "window": 200, "batch_size": 64,
+    "steps": 15000, "lr": 3e-4, "operators": "action", "sigma": 0.01,
+    "hidden": (1024, 1024, 1024), "eval_episodes": 50, "eval_every": 5000,
+}
+_METAWORLD_QUICK = {  # CPU-sized: the paper's loss settings on a smaller net and budget
+    **_METAWORLD_PAPER,
+    "hidden": (256, 256, 256), "steps": 3000, "eval_episodes": 20, "eval_every": 1000,
+    "precision": "bf16",
+}
+# Table 11 as in the paper: 84x84 RGB, pre-trained ResNet-50 fine-tuned (appendix H.2), the
+# MLP (1024, 1024, 1024) on its 2048 features; eval_every as for states (not in the table).
+_METAWORLD_IMAGE_PAPER = {**_METAWORLD_PAPER, "obs": "image", "encoder": "resnet50"}
+# CPU-sized, not the paper: the small conv encoder, a smaller batch and budget, and 10
+# evaluation episodes (rendering is slow on a CPU: up to 500 frames an episode).
+_METAWORLD_IMAGE_QUICK = {
+    **_METAWORLD_QUICK, "obs": "image", "encoder": "conv", "batch_size": 16, "steps": 2000,
+    "eval_episodes": 10, "eval_every": 1000,
+}
+_MAZE2D_PAPER = {  # Table 12
+    "gamma": 1.0, "alpha": 0.1, "lam": 0.5, "k": 100, "window": 200, "batch_size": 64,
+    "steps": 500, "lr": 3e-4, "operators": "action", "sigma": 0.01,
+    "hidden": (1024, 1024, 1024), "eval_episodes": 50, "eval_every": 0,
+}
+_MAZE2D_QUICK = {  # CPU-sized: Table 12's loss settings and budget on a smaller net
+    **_MAZE2D_PAPER,
+    "hidden": (256, 256, 256), "eval_episodes": 20,
+}
+
+# eval_every (not in the tables): 5000, as for MetaWorld, i.e. 3 points per 15000-step run.
+_ADROIT_PAPER = {  # Table 10 (eval: 20 episodes per point, Table 1)
+    "gamma": 1.0, "alpha": 0.1, "lam": 0.5, "k": 64, "window": 200, "batch_size": 20,
+    "steps": 15000, "lr": 3e-4, "operators": "action+state", "sigma": 0.01, "nprobe": 10,
+    "n_neighbors": 10, "margin": 0.1, "hidden": (1024, 1024, 1024), "eval_episodes": 20,
+    "eval_every": 5000,
+}
+_ADROIT_QUICK = {  # CPU-sized: Table 10's loss settings on a smaller net and budget
+    **_ADROIT_PAPER,
+    "hidden": (256, 256, 256), "steps": 3000, "eval_every": 1000, "precision": "bf16",
+}
+_SPARSE_MUJOCO_PAPER = {  # Table 14 (eval: 50 episodes per point, Table 2)
+    "gamma": 1.0, "alpha": 0.1, "lam": 0.5, "k": 100, "window": 200, "batch_size": 64,
+    "steps": 15000, "lr": 3e-4, "operators": "action", "sigma": 0.01,
+    "hidden": (1024, 1024, 1024), "eval_episodes": 50, "eval_every": 5000,
+}
+_SPARSE_MUJOCO_QUICK = {  # CPU-sized: Table 14's loss settings on a smaller net and budget
+    **_SPARSE_MUJOCO_PAPER,
+    "hidden": (256, 256, 256), "steps": 3000, "eval_episodes": 20, "eval_every": 1000,
+    "precision": "bf16",
+}
+# AntMaze: the paper gives no table. Our choice: the settings Tables 11 and 14 share (k 100,
+# batch 64, 15000 steps; Maze2D's 500 steps, Table 12, look too few for an 8-joint ant); the
+# action operator only, as for the other diverse, multi-start navigation data (Maze2D; the
+# paper keeps the state operator for Adroit's narrow data, appendix H.1); 100 evaluation
+# episodes, common for AntMaze in offline RL (a success %'s std error is then <= 5 points).
+_ANTMAZE_PAPER = {**_SPARSE_MUJOCO_PAPER, "eval_episodes": 100}
+_ANTMAZE_QUICK = {**_SPARSE_MUJOCO_QUICK}
+
+SUITES: dict[str, SuiteSpec] = {spec.name: spec for spec in (
+    SuiteSpec(
+        name="metaworld", tasks=METAWORLD_TASKS, headline="success % (success at any step)",
+        profiles={"paper": _METAWORLD_PAPER, "quick": _METAWORLD_QUICK},
+        image_profiles={"paper": _METAWORLD_IMAGE_PAPER, "quick": _METAWORLD_IMAGE_QUICK},
+        stop_on_success=True, generated=True,
+    ),
+    SuiteSpec(
+        name="maze2d", tasks=MAZE2D_TASKS,
+        headline="mean goals reached per episode (continuing, goal resampled on contact, "
+                 "fixed start)",
+        profiles={"paper": _MAZE2D_PAPER, "quick": _MAZE2D_QUICK}, eval_envs=25, generated=True,
+    ),
+    SuiteSpec(
+        name="adroit", tasks=ADROIT_TASKS,
+        headline="D4RL normalized score, 100*(mean return - ref_min)/(ref_max - ref_min)",
+        profiles={"paper": _ADROIT_PAPER, "quick": _ADROIT_QUICK},
+    ),
+    SuiteSpec(
+        name="sparse-mujoco", tasks=MUJOCO_TASKS,
+        headline="success % (episode return above the dataset's 75th-percentile return)",
+        profiles={"paper": _SPARSE_MUJOCO_PAPER, "quick": _SPARSE_MUJOCO_QUICK}, eval_envs=50,
+    ),
+    SuiteSpec(
+        name="antmaze", tasks=ANTMAZE_TASKS, headline="success % (goal reached at any step)",
+        profiles={"paper": _ANTMAZE_PAPER, "quick": _ANTMAZE_QUICK}, stop_on_success=True,
+        eval_envs=50,
+    ),
+)}
+
+
+def get_spec(name: str) -> SuiteSpec:
+    if name not in SUITES:
+        raise SuiteError(f"unknown suite {name!r}; valid suites: {', '.join(SUITES)}")
+    return SUITES[name]
