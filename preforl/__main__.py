@@ -102,8 +102,8 @@ def _parser() -> argparse.ArgumentParser:
                          help="episodes (metaworld, default 50) or goals (maze2d, default 1000)")
     collect.add_argument("--seed", type=at_least(0), default=0, help="first demonstration seed")
     collect.add_argument("--obs", default="state", choices=("state", "image"),
-                         help="image: also render 84x84 RGB frames (metaworld; ~10 frames/s "
-                              "on a CPU)")
+                         help="image: also render 84x84 RGB frames (metaworld; slow on a "
+                              "CPU, see docs/benchmarks.md)")
     collect.set_defaults(command=_collect)
 
     evaluate = commands.add_parser("evaluate", help="evaluate a finished run's checkpoint")

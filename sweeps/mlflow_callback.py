@@ -21,6 +21,7 @@ from ray import tune
 
 from preforl.suites import get_suite
 from sweeps.space import TrialSpec
+from tracking import schema
 from tracking.mlflow_logger import (
     MlflowLogger,
     experiment_id,
@@ -29,8 +30,6 @@ from tracking.mlflow_logger import (
     make_client,
 )
 from tracking.outbox import Outbox
-
-_INFO_KEYS = ("dataset_id", "node_id", "device", "gpu_ids")
 
 
 class MlflowSweepCallback(tune.Callback):
@@ -55,8 +54,8 @@ class MlflowSweepCallback(tune.Callback):
             client = make_client(self.tracking_uri)
             self._experiment_id = experiment_id(client, self.experiment)
             self._parent = find_or_create_run(
-                client, self._experiment_id, key_tag="sweep", key=self.sweep,
-                run_name=self.sweep, tags={"git_commit": git_commit(), **{
+                client, self._experiment_id, key_tag=schema.SWEEP, key=self.sweep,
+                run_name=self.sweep, tags={schema.GIT_COMMIT: git_commit(), **{
                     k: v for k, v in self.sweep_params.items() if k in ("suite", "ablation")}})
             self._parent.log_params(self.sweep_params)
         return self._parent
@@ -66,11 +65,12 @@ class MlflowSweepCallback(tune.Callback):
             spec = TrialSpec(**trial.config["spec"])
             parent = self.parent
             run = find_or_create_run(
-                parent.client, self._experiment_id, key_tag="trial_key", key=spec.key,
+                parent.client, self._experiment_id, key_tag=schema.TRIAL_KEY, key=spec.key,
                 run_name=spec.key, parent_run_id=parent.run_id,
-                tags={"suite": spec.suite, "task": spec.task, "algo": spec.algo,
-                      "ablation": spec.ablation, "seed": spec.seed, "profile": spec.profile,
-                      "git_commit": git_commit(), "swept": ",".join(spec.swept)})
+                tags=schema.trial_tags(suite=spec.suite, task=spec.task, algo=spec.algo,
+                                       ablation=spec.ablation, seed=spec.seed,
+                                       profile=spec.profile, swept=spec.swept,
+                                       git_commit=git_commit()))
             config = spec.config(get_suite(spec.suite))
             run.log_params(config.to_params())
             run.log_config({"spec": spec.as_dict(), "config": config.to_params()})
@@ -103,20 +103,20 @@ class MlflowSweepCallback(tune.Callback):
             step = point.pop("step")
             run.log_metrics(point, step, timestamp)
         if "dataset_digest" in result:
-            run.log_params({"dataset_id": result["dataset_id"]})
+            run.log_params({schema.DATASET_ID: result["dataset_id"]})
             run.log_dataset(result["dataset_id"], result["dataset_digest"], result["dataset_id"])
-        run.set_tags({k: result[k] for k in _INFO_KEYS if k in result})
+        run.set_tags({k: result[k] for k in schema.RUN_INFO if k in result})
 
     def _log_completion(self, trial, checkpoint: tune.Checkpoint | None) -> None:
         run = self.child(trial)
         if checkpoint is not None:
             with tempfile.TemporaryDirectory() as folder:
-                run.log_artifact(checkpoint.to_directory(folder), "checkpoint")
+                run.log_artifact(checkpoint.to_directory(folder), schema.ARTIFACT_CHECKPOINT)
         run.finish("FINISHED")
 
     def _log_error(self, trial, error: str) -> None:
         run = self.child(trial)
-        run.set_tags({"error": error})
+        run.set_tags({schema.ERROR: error})
         run.finish("FAILED")
 
 

@@ -33,6 +33,7 @@ from sweeps.space import (  # noqa: E402
     expand_trials,
     parse_grids,
 )
+from tracking import schema  # noqa: E402
 from tracking.mlflow_logger import DEFAULT_TRACKING_URI, make_client  # noqa: E402
 from tracking.tables import mean_std  # noqa: E402
 
@@ -152,7 +153,7 @@ def format_table(rows: list[tuple[TrialSpec, dict[str, Any], Any]]) -> str:
     groups: dict[tuple, list[float]] = defaultdict(list)
     for spec, metrics, error in rows:
         setting = ", ".join(f"{k}={v}" for k, v in spec.swept.items())
-        score = metrics.get("eval/score")
+        score = metrics.get(schema.SCORE)
         groups[(spec.task, spec.algo, setting)].append(
             math.nan if error is not None or score is None else float(score))
     lines = ["| task | algo | setting | eval/score (mean ± std) | seeds |", "|---|---|---|---|---|"]

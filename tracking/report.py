@@ -17,6 +17,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from preforl.errors import PreforlError
+from tracking import schema
 from tracking.comparisons import Comparison, build_comparisons
 from tracking.figures import sigma_effect, training_curves
 from tracking.mlflow_logger import DEFAULT_TRACKING_URI, MlflowLogger, TrackingError, make_client
@@ -33,8 +34,6 @@ from tracking.render import (
 )
 from tracking.results import LoadedRuns, load_runs
 from tracking.tables import TABLES, Table, build_tables
-
-ARTIFACT_PATH = "report"
 
 
 @dataclass
@@ -88,7 +87,7 @@ def build_report(tracking_uri: str, experiments: list[str], out: str | Path, *,
     report.html.write_text(_html(report, title, tracking_uri))
     if log_to_mlflow:
         for run_id in runs.parent_run_ids:
-            MlflowLogger(client, run_id).log_artifact(out, ARTIFACT_PATH)
+            MlflowLogger(client, run_id).log_artifact(out, schema.ARTIFACT_REPORT)
     return report
 
 

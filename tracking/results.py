@@ -1,7 +1,7 @@
 """Reads a sweep's runs back from MLflow: one ``RunResult`` per finished trial run.
 
 A trial run is a child run tagged ``suite``, ``task``, ``algo``, ``ablation`` (the schema of
-DESIGN.md); its score is the last logged ``eval/score`` (the highest step), its curve every
+``tracking.schema``); its score is the last logged ``eval/score`` (the highest step), its curve every
 ``eval/score`` point. Runs that are still running, failed, or never evaluated are counted, not
 used, so a partial sweep gives partial tables.
 """
@@ -15,10 +15,8 @@ from mlflow import MlflowClient
 from mlflow.entities import Run, ViewType
 from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID
 
+from tracking import schema
 from tracking.mlflow_logger import TrackingError
-
-SCORE = "eval/score"
-_TRIAL_TAGS = ("suite", "task", "algo", "ablation")
 
 
 @dataclass(frozen=True)
@@ -67,10 +65,10 @@ def load_runs(client: MlflowClient, experiments: list[str]) -> LoadedRuns:
     for run in _search_all(client, ids):
         tags = run.data.tags
         if MLFLOW_PARENT_RUN_ID not in tags:
-            if "sweep" in tags:
+            if schema.SWEEP in tags:
                 loaded.parent_run_ids.append(run.info.run_id)
             continue
-        if not all(key in tags for key in _TRIAL_TAGS):
+        if not all(key in tags for key in schema.TRIAL_TAGS):
             loaded.skipped["not a trial run"] += 1
         elif run.info.status != "FINISHED":
             loaded.skipped[run.info.status.lower()] += 1
@@ -81,15 +79,14 @@ def load_runs(client: MlflowClient, experiments: list[str]) -> LoadedRuns:
                 continue
             loaded.results.append(RunResult(
                 run_id=run.info.run_id, suite=tags["suite"], task=tags["task"],
-                algo=tags["algo"], ablation=tags["ablation"], seed=int(tags.get("seed", -1)),
+                algo=tags["algo"], ablation=tags["ablation"], seed=int(tags.get(schema.SEED, -1)),
                 params=dict(run.data.params), swept=_swept(tags, run.data.params),
                 score=curve[-1][1], curve=curve))
     return loaded
 
 
 def _swept(tags: dict[str, str], params: dict[str, str]) -> dict[str, str]:
-    names = [name for name in tags.get("swept", "").split(",") if name]
-    return {name: params.get(name, "?") for name in names}
+    return {name: params.get(name, "?") for name in schema.swept_names(tags)}
 
 
 def _search_all(client: MlflowClient, experiment_ids: list[str]) -> list[Run]:
@@ -106,7 +103,7 @@ def _search_all(client: MlflowClient, experiment_ids: list[str]) -> list[Run]:
 def _score_curve(client: MlflowClient, run_id: str) -> tuple[tuple[int, float], ...]:
     """One point per step; a step logged twice (a resumed trial) keeps its latest value."""
     latest: dict[int, tuple[int, float]] = {}
-    for metric in client.get_metric_history(run_id, SCORE):
+    for metric in client.get_metric_history(run_id, schema.SCORE):
         if metric.step not in latest or metric.timestamp >= latest[metric.step][0]:
             latest[metric.step] = (metric.timestamp, metric.value)
     return tuple((step, value) for step, (_, value) in sorted(latest.items()))

@@ -19,9 +19,9 @@ constants (measured on the old D4RL envs, so approximate on gymnasium-robotics).
 gymnasium-robotics 1.2.1-1.4.2 print a notice on import: door's, hammer's and relocate's dense
 rewards changed in 1.2.1 without a new env version. The change is the sign of the hand-to-object
 term (``+0.1 * distance`` a step where D4RL's envs had ``-0.1``; Gymnasium-Robotics PR 220), so
-returns here are higher than D4RL's envs would give by 0.2 * the summed distance. Measured on
-200-step episodes of zero and random actions (the hand never reaches the object, the worst case):
-+7 to +12 return, i.e. +0.06 (hammer), +0.2-0.3 (relocate), +0.3-0.4 (door) normalized points.
+returns here are higher than D4RL's envs would give by 0.2 * the summed distance: under half a
+normalized point even when the hand never reaches the object (docs/benchmarks.md, "Adroit's
+reward notice"; tests/test_suite_adroit.py checks the relation step by step).
 """
 
 from __future__ import annotations

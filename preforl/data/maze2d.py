@@ -61,8 +61,8 @@ from tqdm.auto import tqdm
 
 from preforl.catalog import MAZE2D_TASKS as TASKS
 from preforl.data.maze_planner import KD, KP, SWITCH_RADIUS, Cell, MazePlanner, WaypointController
-from preforl.data.minari_store import MinariEpisode as EpisodeRecord
 from preforl.data.minari_store import (
+    MinariEpisode,
     dataset_exists,
     flatten_observations,
     load_trajectories,
@@ -201,18 +201,18 @@ class _Trajectory:
         self.rewards.append(float(reward))
         self.success.append(bool(success))
 
-    def record(self, seed: int | None) -> EpisodeRecord:
+    def record(self, seed: int | None) -> MinariEpisode:
         n = len(self.actions)
         truncations = np.zeros(n, dtype=bool)
         truncations[-1] = True
-        return EpisodeRecord(
+        return MinariEpisode(
             {k: np.asarray(v) for k, v in self.observations.items()}, np.asarray(self.actions),
             np.asarray(self.rewards), np.zeros(n, dtype=bool), truncations,
             {"success": np.asarray(self.success, dtype=bool)}, seed)
 
 
 def generate(task: str, goals: int, *, seed: int = 0, noise: float = NOISE,
-             max_traj_steps: int | None = None, progress: bool = False) -> list[EpisodeRecord]:
+             max_traj_steps: int | None = None, progress: bool = False) -> list[MinariEpisode]:
     """The trajectories of one planner run (see the module docstring)."""
     if goals < 1 or noise < 0:
         raise ValueError(f"need goals >= 1 and noise >= 0, got {goals}, {noise}")
@@ -221,7 +221,7 @@ def generate(task: str, goals: int, *, seed: int = 0, noise: float = NOISE,
     base = env.unwrapped  # no time limit: one continuing run
     rng = np.random.default_rng([int(seed), 1])
     controller = WaypointController(base.maze)
-    records: list[EpisodeRecord] = []
+    records: list[MinariEpisode] = []
     try:
         obs, _ = base.reset(seed=int(seed))
         traj, reached, steps = _Trajectory(obs), 0, 0

@@ -55,8 +55,8 @@ from tqdm.auto import tqdm
 
 from preforl.catalog import METAWORLD_TASKS as TASKS
 from preforl.data.episode_stash import EpisodeStash
-from preforl.data.minari_store import MinariEpisode as EpisodeRecord
 from preforl.data.minari_store import (
+    MinariEpisode,
     dataset_exists,
     load_trajectories,
     success_from_infos,
@@ -147,7 +147,7 @@ def demo_seeds(n: int, base_seed: int = 0) -> list[int]:
 
 def scripted_episode(
     env: gym.Env, policy: Any, seed: int, hold_steps: int = HOLD_STEPS, render: bool = False
-) -> EpisodeRecord:
+) -> MinariEpisode:
     """One scripted demo: until first success + ``hold_steps`` steps, at most the time limit.
     ``render``: also record each state's frame (observations ``{"image", "state"}``)."""
     obs, _ = env.reset(seed=seed)
@@ -178,7 +178,7 @@ def scripted_episode(
                    for k, v in infos.items()}
     states = np.asarray(observations)
     recorded: Any = {"image": np.stack(frames), "state": states} if render else states
-    return EpisodeRecord(recorded, np.asarray(actions), np.asarray(rewards),
+    return MinariEpisode(recorded, np.asarray(actions), np.asarray(rewards),
                          np.asarray(terms), np.asarray(truncs), info_arrays, seed)
 
 
@@ -211,7 +211,7 @@ def collect(
     obs: str = "state",
 ) -> str:
     """Collects scripted demos as a Minari dataset (cached) and returns its id; ``obs="image"``
-    also records 84x84 frames (about 10 frames/s on a CPU: minutes for 50 demos). Finished
+    also records 84x84 frames (slow on a CPU: docs/benchmarks.md, "Rendering"). Finished
     demos are stashed as they come (``EpisodeStash``): a stopped collect resumes there."""
     name = env_name(task)
     if episodes < 1 or hold_steps < 0:

@@ -3,8 +3,8 @@
 Frames are uint8 (H, W, 3), rows top to bottom: MuJoCo's offscreen buffer comes bottom-up, so
 each frame is flipped vertically. Rendering is headless through EGL: MuJoCo picks its GL
 backend from ``MUJOCO_GL`` when a renderer is created, so ``enable_egl`` sets it (unless the
-user chose one) right before an env that renders is made, and not at import. With Mesa's
-software EGL a CPU renders about 10 frames/s at 84x84. A renderer that is garbage-collected at
+user chose one) right before an env that renders is made, and not at import. Mesa's software
+EGL renders on the CPU, slowly (docs/benchmarks.md, "Rendering"). A renderer garbage-collected at
 interpreter exit, after EGL is torn down, prints EGL errors: envs that render must be closed
 (``env.close()`` frees the GL context), which every user here does in a ``finally``.
 """

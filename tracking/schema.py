@@ -1,0 +1,44 @@
+"""The MLflow run schema (docs/architecture.md, "MLflow run schema"): the names a sweep writes
+with (``sweeps/mlflow_callback.py``) and the report reads with (``tracking/results.py``).
+
+One parent run per sweep, found again by ``SWEEP``; one child run per trial under it
+(``mlflow.parentRunId``), found again by ``TRIAL_KEY`` and tagged with ``trial_tags``. Params
+are the hyperparameter names of ``preforl.config.TrainConfig`` plus ``DATASET_ID``; metrics
+``train/*`` and ``eval/*`` with their gradient step, ``SCORE`` the suite's headline number.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from typing import Any
+
+__all__ = ["ARTIFACT_CHECKPOINT", "ARTIFACT_CONFIG", "ARTIFACT_REPORT", "DATASET_ID", "ERROR",
+           "GIT_COMMIT", "PROFILE", "RUN_INFO", "SCORE", "SEED", "SWEEP", "SWEPT", "TRIAL_KEY",
+           "TRIAL_TAGS", "swept_names", "trial_tags"]
+
+SWEEP = "sweep"  # parent run: the sweep's name
+TRIAL_KEY = "trial_key"  # child run: the trial's name (suite, task, algo, swept values, seed)
+TRIAL_TAGS = ("suite", "task", "algo", "ablation")  # every trial run has these
+SEED = "seed"
+PROFILE = "profile"
+SWEPT = "swept"  # the hyperparameters the sweep varies, comma-separated
+GIT_COMMIT = "git_commit"
+ERROR = "error"  # a failed trial's last error
+RUN_INFO = ("dataset_id", "node_id", "device", "gpu_ids")  # where a trial ran (its reports)
+DATASET_ID = "dataset_id"  # param: the Minari dataset a trial trained on
+SCORE = "eval/score"
+ARTIFACT_CONFIG = "config.json"  # the trial's resolved config
+ARTIFACT_CHECKPOINT = "checkpoint"  # the trial's final checkpoint folder
+ARTIFACT_REPORT = "report"  # the report, on the sweeps' parent runs
+
+
+def trial_tags(*, suite: str, task: str, algo: str, ablation: str, seed: int, profile: str,
+               swept: Iterable[str], git_commit: str) -> dict[str, Any]:
+    """A trial run's tags."""
+    return {"suite": suite, "task": task, "algo": algo, "ablation": ablation, SEED: seed,
+            PROFILE: profile, GIT_COMMIT: git_commit, SWEPT: ",".join(swept)}
+
+
+def swept_names(tags: dict[str, str]) -> list[str]:
+    """The swept hyperparameters a trial run's tags name."""
+    return [name for name in tags.get(SWEPT, "").split(",") if name]
