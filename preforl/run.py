@@ -23,7 +23,7 @@ from preforl.evaluate import Executor, LocalExecutor, evaluate_policy
 from preforl.logger import JsonlLogger, Logger
 from preforl.policy import MLPPolicy
 from preforl.suites import Suite
-from preforl.trainer import CHECKPOINT_NAME, Trainer, resolve_device
+from preforl.trainer import CHECKPOINT_NAME, Trainer, read_checkpoint, resolve_device
 
 RESULT = "result.json"
 
@@ -148,7 +148,7 @@ def evaluate_saved_run(run_dir: str | Path, *, episodes: int | None = None,
     config = TrainConfig.from_values(result["config"])
     if episodes is not None:
         config = config.replace(eval_episodes=episodes)
-    state = torch.load(run_dir / CHECKPOINT_NAME, map_location="cpu", weights_only=False)
+    state = read_checkpoint(run_dir / CHECKPOINT_NAME)
     policy = MLPPolicy(**state["policy_init"])
     policy.load_state_dict(state["policy"])
     return evaluator(suite, result["task"], config, LocalExecutor(device))(policy.eval())

@@ -11,6 +11,7 @@ at step N and resumed reproduces the uninterrupted run exactly (bit for bit on C
 from __future__ import annotations
 
 import os
+import pickle
 from collections.abc import Callable
 from contextlib import nullcontext
 from pathlib import Path
@@ -29,7 +30,7 @@ from preforl.pairs import PairBatch, PairSampler
 from preforl.policy import MLPPolicy, build_policy, log_prob
 from preforl.seeding import rng_state, seed_everything, set_rng_state
 
-__all__ = ["CHECKPOINT_NAME", "Evaluate", "Trainer", "resolve_device"]
+__all__ = ["CHECKPOINT_NAME", "Evaluate", "Trainer", "read_checkpoint", "resolve_device"]
 
 Evaluate = Callable[[MLPPolicy], dict[str, float]]
 CHECKPOINT_NAME = "checkpoint.pt"  # a run directory's (and a Tune checkpoint's) checkpoint file
@@ -288,4 +289,19 @@ class Trainer:
         os.replace(tmp, path)
 
     def load(self, path: str | Path) -> None:
-        self.load_state_dict(torch.load(path, map_location="cpu", weights_only=False))
+        self.load_state_dict(read_checkpoint(path))
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """A checkpoint's content, read as data only (``torch.load(weights_only=True)``: tensors,
+    numbers, strings and containers of them), so a checkpoint from elsewhere cannot run code.
+    One that holds anything else, such as one written before RNG states were stored as
+    tensors, is refused with a message naming the file."""
+    try:
+        return dict(torch.load(path, map_location="cpu", weights_only=True))
+    except pickle.UnpicklingError:
+        raise PreforlError(
+            f"checkpoint {path} holds pickled Python objects, not only tensors and plain data, "
+            f"so it is not loaded (that could run arbitrary code); it was written by another "
+            f"program or by preforl before 2026-12-15: delete it to start the run from step 0, "
+            f"or retrain") from None

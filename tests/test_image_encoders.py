@@ -16,7 +16,7 @@ from preforl.errors import ConfigError, DatasetError, PreforlError, SuiteError
 from preforl.loss import preforl_loss
 from preforl.policy import log_prob
 from preforl.suites import get_suite
-from preforl.trainer import Trainer
+from preforl.trainer import Trainer, read_checkpoint
 from tests.conftest import make_toy_dataset
 
 TORCHVISION_RESNET50_PARAMETERS = 25_557_032  # torchvision.models.resnet50(), fc included
@@ -283,7 +283,7 @@ def test_image_run_resumes_bit_identically(tmp_path):
     straight.fit()
     first = Trainer.create(config.replace(steps=3), data, device="cpu")
     first.fit(checkpoint_path=tmp_path / "ckpt.pt")
-    state = torch.load(tmp_path / "ckpt.pt", weights_only=False)
+    state = read_checkpoint(tmp_path / "ckpt.pt")
     assert state["config"]["obs"] == "image" and state["policy_init"]["encoder"] == "conv"
     resumed = Trainer.create(config, data, device="cpu")
     resumed.load(tmp_path / "ckpt.pt")

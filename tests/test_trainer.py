@@ -2,11 +2,12 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
 from preforl.config import TrainConfig
-from preforl.errors import DatasetError
+from preforl.errors import DatasetError, PreforlError
 from preforl.trainer import Trainer
 from tests.conftest import make_toy_dataset
 
@@ -127,3 +128,36 @@ def test_checkpoint_from_other_hyperparameters_is_refused(tmp_path, toy_dataset)
     other = Trainer.create(TrainConfig(steps=2, **{**SMALL, "lam": 1.0}), toy_dataset, device="cpu")
     with pytest.raises(ValueError, match="lam"):
         other.load(tmp_path / "ckpt.pt")
+
+
+class _WritesAFile:
+    """Unpickling it runs code: it creates the file its path names."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def test_checkpoints_hold_data_only(tmp_path, toy_dataset):
+    trainer = Trainer.create(TrainConfig(steps=2, **SMALL), toy_dataset, device="cpu")
+    trainer.fit(checkpoint_path=tmp_path / "ckpt.pt")
+    state = torch.load(tmp_path / "ckpt.pt", weights_only=True)  # no pickled objects
+    assert state["step"] == 2 and isinstance(state["rng"]["numpy"]["key"], torch.Tensor)
+
+
+@pytest.mark.parametrize("extra", ["code", "numpy-state"])
+def test_a_checkpoint_with_pickled_objects_is_refused(tmp_path, toy_dataset, extra):
+    trainer = Trainer.create(TrainConfig(steps=2, **SMALL), toy_dataset, device="cpu")
+    state = trainer.state_dict()
+    marker = tmp_path / "code-ran"
+    if extra == "code":
+        state["payload"] = _WritesAFile(marker)
+    else:  # how checkpoints were written before 2026-12-15: numpy's state as an ndarray
+        state["rng"]["numpy"] = np.random.get_state()
+    torch.save(state, tmp_path / "ckpt.pt")
+    with pytest.raises(PreforlError, match=r"checkpoint .*ckpt\.pt holds pickled Python objects"
+                                           r".*delete it to start the run from step 0"):
+        trainer.load(tmp_path / "ckpt.pt")
+    assert not marker.exists()
