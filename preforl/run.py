@@ -102,8 +102,9 @@ def train_run(
     dataset = dataset or load_dataset(suite, task, algo=config.algo, obs=config.obs)
     trainer = Trainer.create(config, dataset, device=device)
     if checkpoint.exists():
+        state = read_checkpoint(checkpoint)  # refuses pickled objects, with its own message
         try:
-            trainer.load(checkpoint)
+            trainer.load_state_dict(state)
         except ValueError as error:
             raise PreforlError(f"{checkpoint} does not match this run: {error}; use another "
                                f"--out or delete the directory to start over") from None

@@ -145,3 +145,21 @@ def test_gpu_index_past_the_gpus_here(monkeypatch, capsys, tmp_path):
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
     fails([*TRAIN, "--device", "cuda:2", "--out", str(tmp_path / "run")], capsys,
           "--device cuda:2: torch sees 2 CUDA GPU(s), cuda:0 to cuda:1")
+
+
+def test_a_run_directory_whose_checkpoint_holds_code_is_refused(capsys, monkeypatch, tmp_path):
+    """Resuming or evaluating a run directory from elsewhere never unpickles its objects."""
+    episode = Episode(np.zeros((5, 3)), np.zeros((5, 2)), np.zeros(5), success=True)
+    _suite_with_data(monkeypatch, [episode, episode])
+    run = tmp_path / "run"
+    assert main([*TRAIN, "--out", str(run), "--set", "steps=2", "--set", "eval_episodes=0",
+                 "--no-progress"]) == 0
+    capsys.readouterr()
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    state["rng"]["numpy"] = np.random.get_state()  # an ndarray: pickled, as before 2026-12-15
+    torch.save(state, run / "checkpoint.pt")
+    message = "holds pickled Python objects"
+    fails(["evaluate", "--run", str(run)], capsys, message, "delete it")
+    (run / "result.json").unlink()  # unfinished: train resumes from the checkpoint
+    fails([*TRAIN, "--out", str(run), "--set", "steps=4", "--set", "eval_episodes=0"], capsys,
+          message, str(run / "checkpoint.pt"))
