@@ -1,4 +1,4 @@
-"""MLflow adapter for ``preforl.logger.Logger``, and the run schema of DESIGN.md.
+"""MLflow adapter for ``preforl.logger.Logger``, and the run schema of ``docs/architecture.md``.
 
 mlflow is imported only in ``tracking/``. Runs are found again by tags, never by random names:
 a sweep's parent run by ``sweep``, a trial's child run by ``trial_key`` under its parent, so a
@@ -24,6 +24,7 @@ from mlflow.entities import Dataset, DatasetInput, Metric, Param, RunTag
 from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
 
 from preforl.errors import PreforlError
+from tracking.store import open_sqlite_store, sqlite_database
 
 DEFAULT_TRACKING_URI = "sqlite:///runs/mlflow.db"
 _BATCH = 900  # MLflow accepts at most 1000 metrics per log_batch
@@ -105,12 +106,12 @@ def make_client(tracking_uri: str, *, must_exist: bool = False) -> MlflowClient:
                 f"cannot reach the MLflow tracking server at {tracking_uri} ({reason}); start it "
                 f"(mlflow server --host 127.0.0.1 --port PORT ...) or pass another --tracking-uri"
             ) from None
-    elif tracking_uri.startswith("sqlite:///"):
-        database = Path(tracking_uri.removeprefix("sqlite:///"))
-        if must_exist and not database.is_file():
+    elif scheme == "sqlite":
+        database = sqlite_database(tracking_uri)
+        if must_exist and database is not None and not database.is_file():
             raise TrackingError(f"no MLflow store at {tracking_uri} ({database.resolve()} does "
                                 f"not exist); pass the --tracking-uri the sweep logged to")
-        database.parent.mkdir(parents=True, exist_ok=True)
+        return open_sqlite_store(tracking_uri)
     return MlflowClient(tracking_uri=tracking_uri)
 
 
@@ -122,10 +123,9 @@ def experiment_id(client: MlflowClient, name: str) -> str:
     if experiment:
         return experiment.experiment_id
     location = None
-    uri = client.tracking_uri
-    if uri.startswith("sqlite:///"):
-        location = (Path(uri.removeprefix("sqlite:///")).resolve().parent / "mlartifacts" /
-                    name).as_uri()
+    database = sqlite_database(client.tracking_uri)  # the URI may carry ?timeout=
+    if database is not None:
+        location = (database.resolve().parent / "mlartifacts" / name).as_uri()
     return client.create_experiment(name, artifact_location=location)
 
 
