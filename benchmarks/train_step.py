@@ -28,15 +28,13 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from preforl.config import TrainConfig  # noqa: E402
-from preforl.data.rendering import IMAGE_SIZE  # noqa: E402
-from preforl.data.trajectories import Episode, TrajectoryDataset  # noqa: E402
+from preforl.data.synthetic import synthetic_dataset  # noqa: E402
 from preforl.trainer import Trainer, resolve_device  # noqa: E402
 
 PRESETS = {  # the paper's sizes (Tables 10 and 11)
@@ -46,20 +44,6 @@ PRESETS = {  # the paper's sizes (Tables 10 and 11)
                    operators="action+state", trajectories=100, failures=100),
 }
 IMAGE_PRESET = "metaworld-image"  # Table 11: the metaworld sizes on 84x84 frames
-
-
-def synthetic_dataset(obs_dim: int, act_dim: int, trajectories: int, failures: int,
-                      length: int = 200, images: bool = False) -> TrajectoryDataset:
-    rng = np.random.default_rng(0)
-    episodes = []
-    for i in range(trajectories + failures):
-        obs = np.cumsum(rng.normal(0, 0.1, (length, obs_dim)), axis=0)
-        actions = rng.uniform(-1, 1, (length, act_dim))
-        frames = (rng.integers(0, 256, (length, IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
-                  if images else None)
-        episodes.append(Episode(obs, actions, rng.random(length), success=i < trajectories,
-                                images=frames))
-    return TrajectoryDataset.from_episodes(episodes, -np.ones(act_dim), np.ones(act_dim), "bench")
 
 
 def step_flops(obs_dim: int, act_dim: int, hidden: tuple[int, ...], states: int) -> float:

@@ -40,6 +40,9 @@ class Suite(SuiteSpec):
     image: Suite | None = None  # the same suite on rendered images (obs=image), if it has one
     # the published Minari datasets a task reads (suites without ``collect``)
     published_ids: Callable[[str], Sequence[str]] | None = None
+    # the task's evaluation env built without its dataset (from the env id's registered spec),
+    # for wall-time calibration; None: ``env_factory`` needs no dataset
+    probe_env: Callable[[str], Callable[[], gym.Env]] | None = None
 
     def for_obs(self, obs: str) -> Suite:
         """This suite for ``obs`` (``state`` | ``image``)."""
@@ -131,6 +134,7 @@ def _adroit(spec: SuiteSpec) -> Suite:
         env_factory=lambda task: adroit.env_factory(task),
         score=adroit.score,
         published_ids=lambda task: [adroit.dataset_id(task)],
+        probe_env=lambda task: _registered_env(adroit.ENV_IDS[adroit.split(task)[0]]),
     )
 
 
@@ -143,6 +147,7 @@ def _sparse_mujoco(spec: SuiteSpec) -> Suite:
         env_factory=lambda task: mujoco.env_factory(task),
         score=mujoco.score,
         published_ids=mujoco.published_ids,
+        probe_env=lambda task: _registered_env(mujoco.ENV_IDS[mujoco.split(task)[0]]),
     )
 
 
@@ -155,7 +160,14 @@ def _antmaze(spec: SuiteSpec) -> Suite:
         env_factory=lambda task: antmaze.env_factory(task),
         score=lambda task, records: success_score(records),
         published_ids=lambda task: [antmaze.dataset_id(task)],
+        probe_env=lambda task: _registered_env(antmaze.ENV_IDS[task]),
     )
+
+
+def _registered_env(env_id: str) -> Callable[[], gym.Env]:
+    from preforl.data import d4rl
+
+    return functools.partial(d4rl.make_env, gym.spec(env_id).to_json())
 
 
 _RUNTIMES: dict[str, Callable[[SuiteSpec], Suite]] = {

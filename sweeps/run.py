@@ -14,8 +14,9 @@ import os
 import socket
 import sys
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -41,13 +42,27 @@ from tracking.tables import mean_std  # noqa: E402
 def main(argv: list[str] | None = None, trainable: Any = None) -> int:
     args = parser().parse_args(argv)
     try:
+        if args.campaign:
+            return run_campaign(args, trainable)
+        if not args.suite:
+            raise ConfigError("pass --suite SUITE (or --campaign NAME)")
         return run_sweep(args, trainable)
     except PreforlError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
 
 
-def run_sweep(args: argparse.Namespace, trainable: Any = None) -> int:
+@dataclass(frozen=True)
+class SweepPlan:
+    """A validated sweep: every trial's config has been built."""
+
+    suite: Suite
+    tasks: list[str]
+    trials: list[TrialSpec]
+    experiment: str
+
+
+def plan_sweep(args: argparse.Namespace) -> SweepPlan:
     suite = get_suite(args.suite)
     tasks = (args.tasks.split(",") if args.tasks else
              list(QUICK_TASKS.get(suite.name, suite.tasks[:2])) if args.profile == "quick"
@@ -61,30 +76,121 @@ def run_sweep(args: argparse.Namespace, trainable: Any = None) -> int:
         else args.seeds, profile=args.profile, ablation=args.ablation,
         overrides=parse_assignments(args.set), grids=parse_grids(args.grid),
         eval_episodes=args.eval_episodes)
-    address = args.address or os.environ.get("RAY_ADDRESS")
-    if not address:  # a local Ray's trials read this machine's datasets (a cluster's nodes: theirs)
-        _check_datasets(suite, tasks)
     experiment = args.experiment or f"{suite.name}-{args.ablation}-{args.profile}"
+    return SweepPlan(suite, tasks, trials, experiment)
+
+
+def run_sweep(args: argparse.Namespace, trainable: Any = None) -> int:
+    plan = plan_sweep(args)
+    if args.dry_run:
+        return _dry_run(args, [plan])
+    address = _address(args)
+    if not address:  # a local Ray's trials read this machine's datasets (a cluster's nodes: theirs)
+        _check_datasets([plan])
     storage = _folder(args.storage or "runs/ray", "--storage")
-    state = storage / experiment
+    state = storage / plan.experiment
     if args.resume and not state.exists():
-        raise PreforlError(f"nothing to resume: no sweep {experiment!r} in {storage}; drop "
+        raise PreforlError(f"nothing to resume: no sweep {plan.experiment!r} in {storage}; drop "
                            f"--resume to start it")
     if not args.resume and state.exists():
-        raise PreforlError(f"sweep {experiment!r} already exists in {storage}; pass --resume to "
-                           f"continue it, or --experiment NEW to start another")
-    report_dir = _folder(args.report_dir or storage.parent / "reports" / experiment,
+        raise PreforlError(f"sweep {plan.experiment!r} already exists in {storage}; pass --resume "
+                           f"to continue it, or --experiment NEW to start another")
+    report_dir = _folder(args.report_dir or storage.parent / "reports" / plan.experiment,
                          "--report-dir")  # checked now, written at the end
-    tracking_uri = args.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI",
-                                                         DEFAULT_TRACKING_URI)
-    make_client(tracking_uri).search_experiments(max_results=1)  # fails fast when unusable
+    tracking_uri = _tracking_uri(args)
     _start_ray(address, args.num_cpus)
-    return _tune(args, suite.name, trials, experiment, storage, report_dir, tracking_uri,
-                 trainable)
+    return _tune(args, plan, storage, report_dir, tracking_uri, trainable)
 
 
-def _tune(args: argparse.Namespace, suite: str, trials: list[TrialSpec], experiment: str,
-          storage: Path, report_dir: Path, tracking_uri: str, trainable: Any) -> int:
+def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
+    """Every sweep of the campaign in order (finished ones skipped, a stopped one resumed),
+    then one report over all of them."""
+    from sweeps.campaign import CampaignState, load_campaign
+
+    if args.suite:
+        raise ConfigError("--campaign runs the sweeps its file lists; drop --suite (and the "
+                          "other sweep options) or drop --campaign")
+    campaign = load_campaign(args.campaign)
+    runs = []
+    for sweep in campaign.sweeps:
+        try:
+            sweep_args = _campaign_parser().parse_args([*sweep.argv, "--experiment",
+                                                         sweep.experiment])
+            plan = plan_sweep(sweep_args)
+        except PreforlError as error:
+            raise ConfigError(f"{campaign.path}: sweep {sweep.name!r}: {error}") from None
+        for name in ("num_cpus", "cpus_per_trial", "eval_workers", "gpus_per_trial",
+                     "max_failures", "address", "tracking_uri", "storage", "dry_run"):
+            setattr(sweep_args, name, getattr(args, name))
+        runs.append((sweep, sweep_args, plan))
+    if args.dry_run:
+        return _dry_run(args, [plan for _, _, plan in runs], campaign=campaign.name)
+    address = _address(args)
+    if not address:
+        _check_datasets([plan for _, _, plan in runs])
+    storage = _folder(args.storage or "runs/ray", "--storage")
+    state = CampaignState(storage, campaign.name)
+    started = state.exists or any((storage / s.experiment).exists() for s in campaign.sweeps)
+    if args.resume and not started:
+        raise PreforlError(f"nothing to resume: campaign {campaign.name!r} has not started in "
+                           f"{storage}; drop --resume to start it")
+    if not args.resume and started:
+        raise PreforlError(f"campaign {campaign.name!r} has already started in {storage}; pass "
+                           f"--resume to continue it")
+    reports = storage.parent / "reports"
+    report_dir = _folder(args.report_dir or reports / campaign.name, "--report-dir")
+    tracking_uri = _tracking_uri(args)
+    _start_ray(address, args.num_cpus)
+    status = 0
+    finished = state.finished()
+    for number, (sweep, sweep_args, plan) in enumerate(runs, 1):
+        heading = f"campaign {campaign.name}: sweep {number}/{len(runs)} {sweep.name}"
+        if sweep.experiment in finished:
+            print(f"{heading}: finished before, skipped", flush=True)
+            continue
+        sweep_args.resume = (storage / sweep.experiment).exists()
+        print(f"{heading} ({len(plan.trials)} trials{', resumed' if sweep_args.resume else ''})",
+              flush=True)
+        code = _tune(sweep_args, plan, storage, _folder(reports / sweep.experiment,
+                                                        "--report-dir"), tracking_uri, trainable)
+        if code == 0:
+            state.mark_finished(sweep.experiment)
+        status = max(status, code)
+    _write_report(tracking_uri, campaign.experiments, report_dir)
+    return status
+
+
+def _address(args: argparse.Namespace) -> str | None:
+    return args.address or os.environ.get("RAY_ADDRESS")
+
+
+def _tracking_uri(args: argparse.Namespace) -> str:
+    """The MLflow URI, checked now: an unusable one fails before Ray starts."""
+    uri: str = args.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI", DEFAULT_TRACKING_URI)
+    make_client(uri).search_experiments(max_results=1)
+    return uri
+
+
+def _dry_run(args: argparse.Namespace, plans: list[SweepPlan], campaign: str | None = None
+             ) -> int:
+    """Prints the trials, their count and an estimated wall time on this machine; starts no
+    Ray and no trial."""
+    from sweeps.estimate import estimate_plans
+
+    for plan in plans:
+        print(f"sweep {plan.experiment}: {len(plan.trials)} trials")
+        for trial in plan.trials:
+            print(f"  {trial.key}")
+    estimate = estimate_plans(plans, cpus_per_trial=args.cpus_per_trial,
+                              eval_workers=args.eval_workers, num_cpus=args.num_cpus)
+    total = sum(len(plan.trials) for plan in plans)
+    print(f"{campaign or 'sweep'}: {total} trials")
+    print(estimate.summary())
+    return 0
+
+
+def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: Path,
+          tracking_uri: str, trainable: Any) -> int:
     import ray
     from ray import tune
 
@@ -100,6 +206,7 @@ def _tune(args: argparse.Namespace, suite: str, trials: list[TrialSpec], experim
         raise PreforlError(
             f"one trial needs {needed} but the cluster has {available}; lower "
             f"--cpus-per-trial/--eval-workers/--gpus-per-trial or add nodes")
+    suite, trials, experiment = plan.suite.name, plan.trials, plan.experiment
     callback = MlflowSweepCallback(tracking_uri, experiment, experiment, {
         "suite": suite, "ablation": args.ablation, "profile": args.profile,
         "trials": len(trials), "algos": ",".join(sorted({t.algo for t in trials})),
@@ -131,21 +238,22 @@ def _tune(args: argparse.Namespace, suite: str, trials: list[TrialSpec], experim
         print(f"FAILED {spec.key}: {str(error).strip().splitlines()[-1]}", file=sys.stderr)
     print(f"\nMLflow: experiment {experiment!r} at {tracking_uri}\n  mlflow ui "
           f"--backend-store-uri {tracking_uri}\nRay results: {storage / experiment}")
-    _write_report(tracking_uri, experiment, report_dir)
+    _write_report(tracking_uri, [experiment], report_dir)
     return 1 if failed else 0
 
 
-def _write_report(tracking_uri: str, experiment: str, out: Path) -> None:
-    """The paper's tables and figures for this sweep (also logged to its parent run)."""
+def _write_report(tracking_uri: str, experiments: list[str], out: Path) -> None:
+    """The paper's tables and figures for these sweeps (also logged to their parent runs)."""
     from tracking.report import build_report
 
     try:
-        report = build_report(tracking_uri, [experiment], out)
+        report = build_report(tracking_uri, experiments, out)
     except PreforlError as error:
         print(f"report not built: {error}", file=sys.stderr)
         return
+    names = " ".join(f"--experiment {name}" for name in experiments)
     print(f"Report: {report.markdown} and {report.html}\n  rebuild: python -m tracking.report "
-          f"--tracking-uri {tracking_uri} --experiment {experiment} --out {out}")
+          f"--tracking-uri {tracking_uri} {names} --out {out}")
 
 
 def format_table(rows: list[tuple[TrialSpec, dict[str, Any], Any]]) -> str:
@@ -164,9 +272,10 @@ def format_table(rows: list[tuple[TrialSpec, dict[str, Any], Any]]) -> str:
     return "\n".join(lines)
 
 
-def _check_datasets(suite: Suite, tasks: list[str]) -> None:
+def _check_datasets(plans: list[SweepPlan]) -> None:
     """Every published dataset the trials read is on disk, or one message with the commands."""
-    missing = sorted({did for task in tasks for did in suite.missing_datasets(task)})
+    missing = sorted({did for plan in plans for task in plan.tasks
+                      for did in plan.suite.missing_datasets(task)})
     if missing:
         commands = " && ".join(f"minari download {did}" for did in missing)
         raise DatasetError(
@@ -222,9 +331,25 @@ def _gpus(text: str) -> float:
     return value
 
 
-def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python sweeps/run.py", description=__doc__.splitlines()[0])
-    p.add_argument("--suite", required=True, choices=list(SUITES))
+class _CampaignParser(argparse.ArgumentParser):
+    """Parses a campaign sweep's options: a bad one raises, naming it, instead of exiting."""
+
+    def error(self, message: str) -> NoReturn:
+        raise ConfigError(message)
+
+
+def _campaign_parser() -> argparse.ArgumentParser:
+    return parser(_CampaignParser)
+
+
+def parser(kind: type[argparse.ArgumentParser] = argparse.ArgumentParser
+           ) -> argparse.ArgumentParser:
+    p = kind(prog="python sweeps/run.py", description=(__doc__ or "").splitlines()[0])
+    p.add_argument("--suite", choices=list(SUITES), help="the suite to sweep")
+    p.add_argument("--campaign", help="run a campaign instead: NAME of sweeps/campaigns/NAME.toml "
+                                      "(paper, cpu) or a .toml path; --resume continues it")
+    p.add_argument("--dry-run", action="store_true",
+                   help="print the trials, their count and an estimated wall time; run nothing")
     p.add_argument("--tasks", help="comma-separated tasks (default: all; quick: a few)")
     p.add_argument("--algos", help="comma-separated of preforl,bc,cpl (default: preforl,bc; "
                                    "preforl for ablations)")

@@ -58,7 +58,7 @@ def load_runs(client: MlflowClient, experiments: list[str]) -> LoadedRuns:
         if experiment is None:
             known = sorted(e.name for e in client.search_experiments(view_type=ViewType.ALL))
             raise TrackingError(
-                f"no experiment {name!r} at {client.tracking_uri}; experiments there: "
+                f"no experiment {name!r} at {client.tracking_uri.partition('?')[0]}; experiments there: "
                 f"{', '.join(known) or 'none'} (pass one with --experiment)")
         ids.append(experiment.experiment_id)
     loaded = LoadedRuns(results=[], parent_run_ids=[])

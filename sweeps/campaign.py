@@ -1,0 +1,201 @@
+"""Campaigns: a named, ordered list of sweeps kept as a TOML file (``sweeps/campaigns/NAME.toml``
+or any path), run in order by ``python sweeps/run.py --campaign NAME`` into one family of MLflow
+experiments (``NAME-SWEEP``), and resumed where they stopped with ``--resume``.
+
+A campaign file::
+
+    description = "what the campaign reproduces"
+
+    [defaults]          # options every sweep takes unless it sets its own
+    profile = "quick"
+    seeds = 3
+
+    [[sweep]]
+    name = "table4"     # the experiment is CAMPAIGN-NAME
+    suite = "metaworld"
+    tasks = ["door-open", "hammer"]   # or "all"; default: the sweep's default
+    algos = ["preforl", "bc"]
+    ablation = "none"
+    set = { policy = "gaussian" }     # --set name=value
+    grid = { sigma = [0.005, 0.01] }  # --grid name=v1,v2
+    eval_episodes = 50
+    note = "why this sweep is here"
+
+Every sweep's options are the ones ``sweeps/run.py`` takes; a file with an unknown key, suite or
+task, or a sweep that fails validation, is refused before anything starts, naming the file, the
+sweep and the key.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from preforl.catalog import get_spec
+from preforl.errors import ConfigError, PreforlError
+
+__all__ = ["CAMPAIGNS_DIR", "Campaign", "CampaignSweep", "CampaignState", "load_campaign"]
+
+CAMPAIGNS_DIR = Path(__file__).resolve().parent / "campaigns"
+_TOP_KEYS = {"description", "defaults", "sweep"}
+_SWEEP_KEYS = {"name", "suite", "tasks", "algos", "ablation", "seeds", "profile", "set", "grid",
+               "eval_episodes", "note"}
+
+
+@dataclass(frozen=True)
+class CampaignSweep:
+    name: str
+    experiment: str  # CAMPAIGN-NAME: the sweep's MLflow experiment and Ray storage folder
+    argv: list[str]  # the sweep's options as sweeps/run.py takes them
+    note: str
+
+
+@dataclass(frozen=True)
+class Campaign:
+    name: str
+    path: Path
+    description: str
+    sweeps: list[CampaignSweep]
+
+    @property
+    def experiments(self) -> list[str]:
+        return [sweep.experiment for sweep in self.sweeps]
+
+
+def load_campaign(name_or_path: str) -> Campaign:
+    """The campaign ``sweeps/campaigns/NAME.toml``, or the file at a path ending in .toml."""
+    path = Path(name_or_path)
+    if path.suffix != ".toml":
+        path = CAMPAIGNS_DIR / f"{name_or_path}.toml"
+    if not path.is_file():
+        known = sorted(p.stem for p in CAMPAIGNS_DIR.glob("*.toml"))
+        raise ConfigError(f"no campaign {name_or_path!r} ({path} does not exist); campaigns: "
+                          f"{', '.join(known)}, or pass the path of a .toml file")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{path}: not valid TOML ({error})") from None
+    unknown = sorted(set(data) - _TOP_KEYS)
+    if unknown:
+        raise ConfigError(f"{path}: unknown key {', '.join(unknown)}; a campaign file has "
+                          f"{', '.join(sorted(_TOP_KEYS))}")
+    defaults = data.get("defaults", {})
+    _check_keys(path, "[defaults]", defaults, _SWEEP_KEYS - {"name", "note"})
+    sweeps = data.get("sweep", [])
+    if not sweeps:
+        raise ConfigError(f"{path}: no [[sweep]] tables; a campaign runs at least one sweep")
+    campaign = path.stem
+    seen: set[str] = set()
+    parsed = []
+    for index, options in enumerate(sweeps, 1):
+        label = f"sweep {options.get('name', f'#{index}')!r}"
+        _check_keys(path, label, options, _SWEEP_KEYS)
+        name = options.get("name")
+        if not isinstance(name, str) or not name:
+            raise ConfigError(f"{path}: {label}: needs name = \"...\" (it names the experiment)")
+        if name in seen:
+            raise ConfigError(f"{path}: {label}: the name is used twice")
+        seen.add(name)
+        merged = {**defaults, **options}
+        try:
+            argv = _argv(merged)
+        except PreforlError as error:
+            raise ConfigError(f"{path}: {label}: {error}") from None
+        parsed.append(CampaignSweep(name, f"{campaign}-{name}", argv, str(merged.get("note", ""))))
+    return Campaign(campaign, path, str(data.get("description", "")), parsed)
+
+
+def _check_keys(path: Path, label: str, options: dict[str, Any], allowed: set[str]) -> None:
+    unknown = sorted(set(options) - allowed)
+    if unknown:
+        raise ConfigError(f"{path}: {label}: unknown key {', '.join(unknown)}; valid keys: "
+                          f"{', '.join(sorted(allowed))}")
+
+
+def _argv(options: dict[str, Any]) -> list[str]:
+    """A sweep's options as the sweeps/run.py arguments they stand for."""
+    if "suite" not in options:
+        raise ConfigError("needs suite = \"...\"")
+    suite = get_spec(str(options["suite"]))
+    argv = ["--suite", suite.name]
+    tasks = options.get("tasks")
+    if tasks is not None:
+        tasks = list(suite.tasks) if tasks == "all" else _strings("tasks", tasks)
+        for task in tasks:
+            if task not in suite.tasks:
+                raise ConfigError(f"key tasks: unknown task {task!r} for suite "
+                                  f"{suite.name}; valid tasks: {', '.join(suite.tasks)}")
+        argv += ["--tasks", ",".join(tasks)]
+    if "algos" in options:
+        argv += ["--algos", ",".join(_strings("algos", options["algos"]))]
+    for key in ("ablation", "profile"):
+        if key in options:
+            argv += [f"--{key}", str(options[key])]
+    for key in ("seeds", "eval_episodes"):
+        if key in options:
+            if not isinstance(options[key], int) or isinstance(options[key], bool):
+                raise ConfigError(f"key {key} must be a whole number, got "
+                                  f"{options[key]!r}")
+            argv += [f"--{key.replace('_', '-')}", str(options[key])]
+    for key, flag in (("set", "--set"), ("grid", "--grid")):
+        table = options.get(key, {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"key {key} must be a table, e.g. "
+                              f"{key} = {{ sigma = 0.01 }}")
+        for name, value in table.items():
+            if key == "grid":
+                if not isinstance(value, list) or not value:
+                    raise ConfigError(f"key grid.{name} must be a list of "
+                                      f"values, e.g. [0.005, 0.01]")
+                joiner = ";" if name == "hidden" else ","
+                argv += [flag, f"{name}={joiner.join(_value(v) for v in value)}"]
+            else:
+                argv += [flag, f"{name}={_value(value)}"]
+    return argv
+
+
+def _strings(key: str, value: Any) -> list[str]:
+    if isinstance(value, str):
+        return [v for v in value.split(",") if v]
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise ConfigError(f"key {key} must be a list of names")
+    return list(value)
+
+
+def _value(value: Any) -> str:
+    """A TOML value as --set/--grid text: lists are hidden sizes (256,256), inf stays inf."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, list):
+        return ",".join(str(v) for v in value)
+    if isinstance(value, float) and math.isinf(value):
+        return "inf"
+    return str(value)
+
+
+class CampaignState:
+    """Which of a campaign's sweeps have finished (``STORAGE/CAMPAIGN.campaign.json``)."""
+
+    def __init__(self, storage: Path, campaign: str) -> None:
+        self.path = storage / f"{campaign}.campaign.json"
+
+    @property
+    def exists(self) -> bool:
+        return self.path.exists()
+
+    def finished(self) -> list[str]:
+        if not self.path.exists():
+            return []
+        return list(json.loads(self.path.read_text())["finished"])
+
+    def mark_finished(self, experiment: str) -> None:
+        finished = self.finished()
+        if experiment not in finished:
+            finished.append(experiment)
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        tmp.write_text(json.dumps({"finished": finished}, indent=1) + "\n")
+        tmp.replace(self.path)

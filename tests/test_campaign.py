@@ -1,0 +1,141 @@
+"""Campaigns: a TOML list of sweeps run in order, resumed after a kill, refused when malformed,
+and estimated by --dry-run without starting anything."""
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mlflow import MlflowClient
+
+from sweeps.campaign import load_campaign
+from sweeps.run import main
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY_SET = ('set = { steps = 30, eval_every = 15, hidden = [16, 16], batch_size = 8, k = 20, '
+            'window = 40, log_every = 5 }')
+
+
+def write_campaign(folder: Path, body: str, name: str = "tiny") -> Path:
+    path = folder / f"{name}.toml"
+    path.write_text(body)
+    return path
+
+
+TINY = f"""
+description = "two tiny sweeps"
+
+[defaults]
+profile = "quick"
+seeds = 1
+eval_episodes = 2
+
+[[sweep]]
+name = "first"
+suite = "metaworld"
+tasks = ["button-press"]
+algos = ["bc"]
+{TINY_SET}
+
+[[sweep]]
+name = "second"
+suite = "metaworld"
+tasks = ["button-press"]
+algos = ["preforl"]
+grid = {{ sigma = [0.01, 0.05] }}
+{TINY_SET}
+"""
+
+
+def test_the_shipped_campaigns_are_valid():
+    for name in ("paper", "cpu"):
+        campaign = load_campaign(name)
+        assert campaign.sweeps and all(s.experiment.startswith(f"{name}-")
+                                       for s in campaign.sweeps)
+    assert [s.name for s in load_campaign("cpu").sweeps][:3] == [
+        "a-table4-metaworld-state", "b-fig4-sigma", "c-table3-maze2d"]
+
+
+@pytest.mark.parametrize("edit, fragments", [
+    (lambda s: s.replace('description =', 'descripton ='), ["unknown key descripton"]),
+    (lambda s: s.replace('algos = ["bc"]', 'algo = ["bc"]'), ["sweep 'first'", "unknown key algo"]),
+    (lambda s: s.replace('suite = "metaworld"', 'suite = "atari"', 1),
+     ["sweep 'first'", "unknown suite 'atari'"]),
+    (lambda s: s.replace('tasks = ["button-press"]', 'tasks = ["dance"]', 1),
+     ["sweep 'first'", "key tasks", "unknown task 'dance'"]),
+    (lambda s: s.replace('sigma = [0.01, 0.05]', 'sigma = [0.01, -1]'),
+     ["sweep 'second'", "sigma must be > 0"]),
+    (lambda s: s.replace('seeds = 1', 'seeds = "one"'), ["sweep 'first'", "key seeds"]),
+])
+def test_a_bad_campaign_file_is_refused_naming_file_sweep_and_key(edit, fragments, tmp_path,
+                                                                   capsys):
+    path = write_campaign(tmp_path, edit(TINY))
+    assert main(["--campaign", str(path), "--storage", str(tmp_path / "ray")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1, err
+    assert str(path) in err
+    for fragment in fragments:
+        assert fragment in err, err
+    assert not (tmp_path / "ray").exists()
+
+
+def test_dry_run_prints_trials_and_an_estimate_and_starts_nothing(tmp_path, capsys,
+                                                                   monkeypatch):
+    import ray
+
+    monkeypatch.setenv("PREFORL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
+    path = write_campaign(tmp_path, TINY)
+    argv = ["--campaign", str(path), "--dry-run", "--storage", str(tmp_path / "ray")]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "sweep tiny-first: 1 trials" in out and "sweep tiny-second: 2 trials" in out
+    assert "metaworld-button-press-preforl-sigma=0.05-seed0" in out
+    assert "tiny: 3 trials" in out and "estimated wall time on this machine" in out
+    assert "measured now" in out and (tmp_path / "cache" / "calibration.json").exists()
+    assert not ray.is_initialized() and not (tmp_path / "ray").exists()
+    assert not (tmp_path / "datasets").exists()  # no dataset was generated either
+    assert main(argv) == 0  # the second estimate reads the cached calibration
+    assert "0 measured now, 3 from" in capsys.readouterr().out
+
+
+def test_a_killed_campaign_resumes_with_one_finished_run_per_trial(tmp_path):
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    env = {**os.environ, "MINARI_DATASETS_PATH": str(tmp_path / "datasets"),
+           "PYTHONPATH": str(ROOT)}
+    path = write_campaign(tmp_path, TINY)
+    argv = [sys.executable, "sweeps/run.py", "--campaign", str(path), "--num-cpus", "2",
+            "--storage", str(tmp_path / "ray"), "--tracking-uri", uri]
+    driver = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 400
+    second = tmp_path / "ray" / "tiny-second"
+    while time.time() < deadline and not list(second.glob("*/checkpoint_000000")):
+        time.sleep(1)
+    assert list(second.glob("*/checkpoint_000000")), "the second sweep never reported"
+    with contextlib.suppress(ProcessLookupError):  # the driver and its local Ray processes
+        os.killpg(driver.pid, signal.SIGKILL)
+    driver.wait()
+    again = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert again.returncode == 2 and "pass --resume" in again.stderr
+    resumed = subprocess.run([*argv, "--resume"], cwd=ROOT, env=env, capture_output=True,
+                             text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "sweep 1/2 first: finished before, skipped" in resumed.stdout
+    assert "sweep 2/2 second (2 trials, resumed)" in resumed.stdout
+    client = MlflowClient(uri)
+    names = {}
+    for experiment in ("tiny-first", "tiny-second"):
+        runs = client.search_runs([client.get_experiment_by_name(experiment).experiment_id])
+        kids = [r for r in runs if "trial_key" in r.data.tags]
+        assert all(r.info.status == "FINISHED" for r in kids)
+        names[experiment] = sorted(r.info.run_name for r in kids)
+    assert names == {"tiny-first": ["metaworld-button-press-bc-seed0"],
+                     "tiny-second": ["metaworld-button-press-preforl-sigma=0.01-seed0",
+                                     "metaworld-button-press-preforl-sigma=0.05-seed0"]}
+    report = (tmp_path / "reports" / "tiny" / "report.md").read_text()
+    assert "tiny-first" in report and "tiny-second" in report
