@@ -130,6 +130,15 @@ SUITES: dict[str, SuiteSpec] = {spec.name: spec for spec in (
         image_profiles={"paper": _METAWORLD_IMAGE_PAPER, "quick": _METAWORLD_IMAGE_QUICK},
         stop_on_success=True, generated=True,
     ),
+    # A reading of the gap to the paper, not one of its benchmarks: the same tasks and profiles,
+    # with demonstrations that run the scripted policy for the whole episode (500 steps)
+    # instead of stopping 25 steps after the first success.
+    SuiteSpec(
+        name="metaworld-full-demos", tasks=METAWORLD_TASKS,
+        headline="success % (success at any step)",
+        profiles={"paper": _METAWORLD_PAPER, "quick": _METAWORLD_QUICK},
+        stop_on_success=True, generated=True,
+    ),
     SuiteSpec(
         name="maze2d", tasks=MAZE2D_TASKS,
         headline="mean goals reached per episode (continuing, goal resampled on contact, "

@@ -112,6 +112,19 @@ def _metaworld(spec: SuiteSpec) -> Suite:
     ))
 
 
+def _metaworld_full_demos(spec: SuiteSpec) -> Suite:
+    from preforl.data import metaworld
+
+    full = metaworld.MAX_EPISODE_STEPS  # hold for the rest of the episode after success
+    return Suite(
+        **_spec_fields(spec),
+        load_dataset=lambda task: metaworld.load(task, hold_steps=full),
+        env_factory=lambda task: functools.partial(metaworld.make_env, task),
+        score=lambda task, records: success_score(records),
+        collect=functools.partial(metaworld.collect, hold_steps=full),
+    )
+
+
 def _maze2d(spec: SuiteSpec) -> Suite:
     from preforl.data import maze2d
 
@@ -171,6 +184,6 @@ def _registered_env(env_id: str) -> Callable[[], gym.Env]:
 
 
 _RUNTIMES: dict[str, Callable[[SuiteSpec], Suite]] = {
-    "metaworld": _metaworld, "maze2d": _maze2d, "adroit": _adroit,
-    "sparse-mujoco": _sparse_mujoco, "antmaze": _antmaze,
+    "metaworld": _metaworld, "metaworld-full-demos": _metaworld_full_demos, "maze2d": _maze2d,
+    "adroit": _adroit, "sparse-mujoco": _sparse_mujoco, "antmaze": _antmaze,
 }
