@@ -85,8 +85,8 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument("--algo", default="preforl", help=" | ".join(ALGORITHMS))
     train.add_argument("--seed", type=at_least(0), default=0)
     train.add_argument("--profile", default="paper", choices=PROFILES)
-    train.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                       help="override a hyperparameter (repeatable)")
+    train.add_argument("--set", action="extend", nargs="+", default=[], metavar="NAME=VALUE",
+                       help="override hyperparameters: NAME=VALUE ... (repeatable)")
     train.add_argument("--out", help="run directory (default runs/train/SUITE/TASK/ALGO-seedN); "
                                      "an unfinished run there is resumed")
     train.add_argument("--device", default="auto", help="auto | cpu | cuda")

@@ -26,6 +26,7 @@ from preforl.config import at_least, parse_assignments  # noqa: E402
 from preforl.data.minari_store import datasets_root  # noqa: E402
 from preforl.errors import ConfigError, DatasetError, PreforlError  # noqa: E402
 from preforl.suites import Suite, get_suite  # noqa: E402
+from sweeps.search import add_search_arguments, check_grid_arguments  # noqa: E402
 from sweeps.space import (  # noqa: E402
     ABLATIONS,
     DEFAULT_SEEDS,
@@ -60,6 +61,7 @@ class SweepPlan:
     tasks: list[str]
     trials: list[TrialSpec]
     experiment: str
+    search: Any = None  # --search random|optuna: its sweeps.search.SearchPlan (trials: planned)
 
 
 def plan_sweep(args: argparse.Namespace) -> SweepPlan:
@@ -71,6 +73,14 @@ def plan_sweep(args: argparse.Namespace) -> SweepPlan:
     unknown = [a for a in algos if a not in ALGORITHMS]
     if unknown:
         raise ConfigError(f"unknown algo {', '.join(unknown)}; valid: {', '.join(ALGORITHMS)}")
+    if args.search != "grid":  # a search of --space, each configuration over seeds: sweeps/search.py
+        from sweeps.search import planned_runs, plan_search
+
+        search = plan_search(args, suite, tasks, algos, DEFAULT_SEEDS[args.profile]
+                             if args.seeds is None else args.seeds)
+        return SweepPlan(suite, tasks, planned_runs(search), args.experiment or
+                         f"{suite.name}-{args.search}-{args.profile}", search)
+    check_grid_arguments(args)
     trials = expand_trials(
         suite, tasks=tasks, algos=algos, seeds=DEFAULT_SEEDS[args.profile] if args.seeds is None
         else args.seeds, profile=args.profile, ablation=args.ablation,
@@ -191,8 +201,13 @@ def _dry_run(args: argparse.Namespace, plans: list[SweepPlan], campaign: str | N
 
 def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: Path,
           tracking_uri: str, trainable: Any) -> int:
+    if plan.search is not None:  # --search random|optuna: sweeps/search_tune.py
+        from sweeps.search_tune import tune_search
+
+        return tune_search(args, plan, storage, report_dir, tracking_uri, trainable)
     import ray
     from ray import tune
+    from ray.tune.logger import CSVLoggerCallback, JsonLoggerCallback, TBXLoggerCallback
 
     from sweeps.executor import trial_resources
     from sweeps.mlflow_callback import MlflowSweepCallback
@@ -212,6 +227,16 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
         "trials": len(trials), "algos": ",".join(sorted({t.algo for t in trials})),
         "tasks": ",".join(sorted({t.task for t in trials})), "storage": str(storage)})
     runnable = tune.with_resources(trainable or train_trial, resources)
+    # The classic trial table, whose columns can be chosen (Tune's newer one shows the spec
+    # dict's tail and the first four metrics); Tune's loggers but TensorBoard's unless asked
+    # for, which warns on every report about the non-scalar ``history``.
+    os.environ["RAY_AIR_NEW_OUTPUT"] = "0"
+    os.environ["TUNE_DISABLE_AUTO_CALLBACK_LOGGERS"] = "1"
+    loggers: list[tune.Callback] = [CSVLoggerCallback(), JsonLoggerCallback()]
+    if args.tensorboard:
+        loggers.append(TBXLoggerCallback())
+    reporter = tune.CLIReporter(metric_columns=TABLE_METRICS,
+                                parameter_columns=table_parameters(trials))
     if args.resume:
         tuner = tune.Tuner.restore(str(storage / experiment), runnable, resume_unfinished=True,
                                    resume_errored=True)
@@ -224,7 +249,8 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
                 trial_name_creator=lambda trial: trial.config["spec"]["key"],
                 trial_dirname_creator=lambda trial: trial.config["spec"]["key"]),
             run_config=tune.RunConfig(
-                name=experiment, storage_path=str(storage), callbacks=[callback],
+                name=experiment, storage_path=str(storage), callbacks=[callback, *loggers],
+                progress_reporter=reporter,
                 failure_config=tune.FailureConfig(max_failures=args.max_failures),
                 checkpoint_config=tune.CheckpointConfig(num_to_keep=2)))
     results = tuner.fit()
@@ -254,6 +280,19 @@ def _write_report(tracking_uri: str, experiments: list[str], out: Path) -> None:
     names = " ".join(f"--experiment {name}" for name in experiments)
     print(f"Report: {report.markdown} and {report.html}\n  rebuild: python -m tracking.report "
           f"--tracking-uri {tracking_uri} {names} --out {out}")
+
+
+# The trial table's metric columns: result key -> header.
+TABLE_METRICS = {"step": "step", "eval/score": "score", "train/pair_weight": "pair weight",
+                 "train/loss": "loss"}
+
+
+def table_parameters(trials: list[TrialSpec]) -> dict[str, str]:
+    """The trial table's parameter columns: what tells the trials apart (config key ->
+    header), the swept values included."""
+    swept = sorted({name for trial in trials for name in trial.swept})
+    return {"spec/task": "task", "spec/algo": "algo",
+            **{f"spec/swept/{name}": name for name in swept}, "spec/seed": "seed"}
 
 
 def format_table(rows: list[tuple[TrialSpec, dict[str, Any], Any]]) -> str:
@@ -357,10 +396,10 @@ def parser(kind: type[argparse.ArgumentParser] = argparse.ArgumentParser
                    help="the paper's grid to sweep (none = the suite's main table)")
     p.add_argument("--seeds", type=int, help="seeds per setting (default: paper 5, quick 2)")
     p.add_argument("--profile", default="paper", choices=PROFILES)
-    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="fix a hyperparameter for every trial (repeatable)")
-    p.add_argument("--grid", action="append", default=[], metavar="NAME=V1,V2",
-                   help="sweep any hyperparameter (repeatable), crossed with the rest")
+    p.add_argument("--set", action="extend", nargs="+", default=[], metavar="NAME=VALUE",
+                   help="fix hyperparameters for every trial: NAME=VALUE ... (repeatable)")
+    p.add_argument("--grid", action="extend", nargs="+", default=[], metavar="NAME=V1,V2",
+                   help="sweep hyperparameters: NAME=V1,V2 ... (repeatable), crossed with the rest")
     p.add_argument("--eval-episodes", type=at_least(1), help="evaluation episodes per evaluation")
     p.add_argument("--num-cpus", type=at_least(1), help="CPUs of the local Ray (default: all)")
     p.add_argument("--cpus-per-trial", type=at_least(1), default=1,
@@ -380,6 +419,9 @@ def parser(kind: type[argparse.ArgumentParser] = argparse.ArgumentParser
     p.add_argument("--report-dir", help="where the sweep's report goes (default: "
                                         "STORAGE/../reports/EXPERIMENT)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted sweep")
+    add_search_arguments(p)  # --search, --space, --num-samples, ...: sweeps/search.py
+    p.add_argument("--tensorboard", action="store_true",
+                   help="also write TensorBoard event files in each trial's folder")
     return p
 
 

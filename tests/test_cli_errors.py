@@ -163,3 +163,7 @@ def test_a_run_directory_whose_checkpoint_holds_code_is_refused(capsys, monkeypa
     (run / "result.json").unlink()  # unfinished: train resumes from the checkpoint
     fails([*TRAIN, "--out", str(run), "--set", "steps=4", "--set", "eval_episodes=0"], capsys,
           message, str(run / "checkpoint.pt"))
+
+
+def test_several_pairs_follow_one_set(capsys):
+    fails([*TRAIN, "--set", "steps=5", "lam=2"], capsys, "lam must be in (0, 1]")

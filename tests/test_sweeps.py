@@ -212,8 +212,15 @@ def test_small_ablation_sweep_logs_every_trial(local_ray, tmp_path, capsys):
     assert main([*LOCAL, "--algos", "preforl", "--grid", "sigma=0.01,0.05", "--seeds", "2",
                  "--storage", str(tmp_path / "ray"), "--tracking-uri", uri,
                  "--experiment", "abl"]) == 0
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
     assert "| button-press | preforl | sigma=0.01 |" in out and "2/2 |" in out
+    # Tune's trial table: what tells the trials apart, the step, the score and the pair weight
+    header = [line for line in out.splitlines() if "Trial name" in line][-1]  # with results
+    for column in ("task", "algo", "sigma", "seed", "step", "score", "pair weight"):
+        assert column in header, header
+    assert "spec" not in header and "TensorBoard" not in captured.out + captured.err
+    assert not list((tmp_path / "ray" / "abl").glob("*/events.out.tfevents*"))
     client, kids = children(uri, "abl")
     report = tmp_path / "reports" / "abl"  # built at the end of the sweep, logged to its parent
     table = (report / "report.md").read_text()
@@ -331,3 +338,12 @@ def test_killed_sweep_resumes_with_one_run_per_trial(tmp_path, stop):
     assert sorted(r.info.run_name for r in kids) == sorted(
         f"metaworld-button-press-{a}-seed{s}" for a in ("preforl", "bc") for s in (0, 1))
     assert all(r.info.status == "FINISHED" for r in kids)
+
+
+def test_several_pairs_follow_one_set_or_grid():
+    from sweeps.run import parser
+
+    args = parser().parse_args(["--suite", "metaworld", "--set", "steps=5", "k=20", "--set",
+                                "lam=1", "--grid", "sigma=0.01,0.02", "alpha=0.1,1"])
+    assert args.set == ["steps=5", "k=20", "lam=1"]
+    assert args.grid == ["sigma=0.01,0.02", "alpha=0.1,1"]
