@@ -1,0 +1,82 @@
+"""Throughput of sweeps already run: trials per hour, and the campaign's wall time against the
+sum of its trials' own compute time (training + evaluation seconds each trial reported).
+
+    python benchmarks/campaign_throughput.py runs/ray/EXPERIMENT [runs/ray/EXPERIMENT2 ...]
+    python benchmarks/campaign_throughput.py ~/.cache/preforl-campaign/cpu/ray/cpu-* --json
+
+Reads each trial folder's ``result.json`` (one line per report). Overhead = 1 - compute /
+(wall x concurrency), where concurrency is the most trials that ran at once; a trial's own
+overhead (start-up, dataset load, checkpoints, reporting) is its run time minus its compute.
+A trial is counted when it reported its last step (``step`` = its config's ``steps``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class TrialTimes:
+    name: str
+    start: float  # epoch seconds of the first report minus that report's own duration
+    end: float  # epoch seconds of the last report
+    compute: float  # sum of train_seconds + eval_seconds over its reports
+    run: float  # Tune's time_total_s at the last report (retries add theirs)
+    finished: bool
+
+
+def trial_times(folder: Path) -> TrialTimes | None:
+    lines = [json.loads(line) for line in (folder / "result.json").read_text().splitlines()
+             if line.strip()] if (folder / "result.json").exists() else []
+    if not lines:
+        return None
+    steps = int(lines[-1]["config"]["spec"]["values"].get("steps", 0) or 0) or None
+    compute = sum(r.get("train_seconds", 0.0) + r.get("eval_seconds", 0.0) for r in lines)
+    return TrialTimes(folder.name, lines[0]["timestamp"] - lines[0]["time_this_iter_s"],
+                      lines[-1]["timestamp"], compute, lines[-1]["time_total_s"],
+                      steps is None or lines[-1]["step"] >= steps)
+
+
+def concurrency(trials: list[TrialTimes]) -> int:
+    events = sorted([(t.start, 1) for t in trials] + [(t.end, -1) for t in trials])
+    running = most = 0
+    for _, change in events:
+        running += change
+        most = max(most, running)
+    return most
+
+
+def summary(experiments: list[Path]) -> dict[str, float]:
+    trials = [t for folder in experiments for sub in sorted(folder.iterdir()) if sub.is_dir()
+              for t in [trial_times(sub)] if t is not None]
+    if not trials:
+        raise SystemExit("no trial has reported yet")
+    finished = [t for t in trials if t.finished]
+    wall = max(t.end for t in trials) - min(t.start for t in trials)
+    parallel = concurrency(trials)
+    compute = sum(t.compute for t in trials)
+    return {"trials_reported": len(trials), "trials_finished": len(finished),
+            "wall_s": wall, "concurrency": parallel, "compute_s": compute,
+            "trials_per_hour": 3600 * len(finished) / wall if wall else 0.0,
+            "overhead": 1 - compute / (wall * parallel) if wall else 0.0,
+            "mean_trial_run_s": sum(t.run for t in finished) / max(len(finished), 1),
+            "mean_trial_compute_s": sum(t.compute for t in finished) / max(len(finished), 1)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("experiments", nargs="+", type=Path, help="Ray storage experiment folders")
+    parser.add_argument("--json", action="store_true", help="one JSON object on the last line")
+    args = parser.parse_args()
+    figures = summary(args.experiments)
+    for name, value in figures.items():
+        print(f"{name:>22}: {value:.3f}" if isinstance(value, float) else f"{name:>22}: {value}")
+    if args.json:
+        print(json.dumps(figures))
+
+
+if __name__ == "__main__":
+    main()
