@@ -37,7 +37,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -132,16 +132,18 @@ def one_env_loop(policy: MLPPolicy, env: gym.Env, seeds: list[int],
 def bench(name: str, episodes: int, num_envs: int, hidden: tuple[int, ...], precision: str,
           device: torch.device) -> dict:
     probe = make_env(name)
-    obs_dim, act_dim = probe.observation_space.shape[0], probe.action_space.shape[0]
+    observation_space = cast(gym.spaces.Box, probe.observation_space)
+    action_space = cast(gym.spaces.Box, probe.action_space)
+    obs_dim, act_dim = observation_space.shape[0], action_space.shape[0]
     torch.manual_seed(0)
     policy = MLPPolicy(obs_dim, act_dim, hidden, kind="fixed_var",
-                       action_low=torch.as_tensor(probe.action_space.low),
-                       action_high=torch.as_tensor(probe.action_space.high)).eval()
+                       action_low=torch.as_tensor(action_space.low),
+                       action_high=torch.as_tensor(action_space.high)).eval()
     seeds = list(range(1_000_000, 1_000_000 + episodes))
     result: dict[str, Any] = {"env": name, "episodes": episodes, "num_envs": num_envs,
                               "hidden": list(hidden), "threads": torch.get_num_threads(),
                               "precision": precision, "device": str(device)}
-    modes = {}
+    modes: dict[str, dict[str, Any]] = {}
     close_idle_envs()
     for mode in ("one_env", "vectorised", "vectorised_reused"):
         TIMERS.update(policy=0.0, env=0.0, make=0.0)
@@ -150,13 +152,13 @@ def bench(name: str, episodes: int, num_envs: int, hidden: tuple[int, ...], prec
             returns, steps = one_env_loop(policy.to(device), probe, seeds, device)
         else:
             original = MLPPolicy.act
-            MLPPolicy.act = timed_act(original)
+            MLPPolicy.act = timed_act(original)  # type: ignore[method-assign]  # timed, then put back
             try:
                 records = evaluate_policy(policy, functools.partial(make_env, name), seeds,
                                           executor=LocalExecutor(device), num_envs=num_envs,
                                           precision=precision)
             finally:
-                MLPPolicy.act = original
+                MLPPolicy.act = original  # type: ignore[method-assign]  # the method patched above
             returns, steps = [r.episode_return for r in records], sum(r.length for r in records)
         wall = time.perf_counter() - start
         modes[mode] = {"episodes_per_s": episodes / wall, "steps_per_s": steps / wall,
@@ -171,8 +173,8 @@ def bench(name: str, episodes: int, num_envs: int, hidden: tuple[int, ...], prec
                                    rtol=1e-3, atol=1e-3)
     result["max_return_change"] = float(np.max(np.abs(np.subtract(
         modes["vectorised"]["returns"], modes["one_env"]["returns"]))))  # bf16 against fp32
-    for mode in modes.values():
-        del mode["returns"]
+    for timings in modes.values():
+        del timings["returns"]
     result.update(modes)
     for mode in ("vectorised", "vectorised_reused"):
         result[mode]["speedup"] = modes[mode]["episodes_per_s"] / modes["one_env"]["episodes_per_s"]

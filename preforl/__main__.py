@@ -9,6 +9,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import cast
 
 from preforl.algorithms import ALGORITHMS
 from preforl.catalog import PROFILES, SUITES
@@ -20,7 +21,7 @@ from preforl.suites import get_suite
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        return args.command(args)
+        return cast(int, args.command(args))
     except PreforlError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
@@ -54,7 +55,9 @@ def _collect(args: argparse.Namespace) -> int:
     if suite.collect is None:
         raise PreforlError(f"suite {suite.name} uses published datasets; nothing to collect")
     sizes = {} if args.episodes is None else {"episodes": args.episodes}
-    dataset_id = suite.for_obs(args.obs).collect(args.task, seed=args.seed, **sizes)
+    collect = suite.for_obs(args.obs).collect
+    assert collect is not None  # a suite's image variant collects where the suite does
+    dataset_id = collect(args.task, seed=args.seed, **sizes)
     print(dataset_id)
     return 0
 

@@ -15,11 +15,14 @@ The pool index is meant to be built once per dataset, and every preferred step d
 from __future__ import annotations
 
 import math
-from typing import TypeVar
+from typing import TYPE_CHECKING, TypeVar
 
 import faiss
 import numpy as np
 import torch
+
+if TYPE_CHECKING:
+    from numpy.typing import DTypeLike
 
 from preforl.degrade_checks import margin_check, n_neighbors_check, nprobe_check, sigma_check
 
@@ -130,6 +133,9 @@ class StateDegrader:
             raise ValueError(f"StateDegrader: pool_groups must have shape ({n},), got "
                              f"{self._groups.shape}")
         self.nlist = (nlist or _auto_nlist(n)) if index == "ivfflat" else None
+        self.nprobe: int | None
+        self.train_size: int | None
+        self._index: faiss.IndexIVFFlat | faiss.IndexFlatL2
         if self.nlist:
             self.index_type = "ivfflat"
             self.nprobe = min(nprobe, self.nlist)
@@ -182,7 +188,8 @@ class StateDegrader:
         dist, idx = _search_chunked(self._index, flat, k)
         return dist.reshape(*query.shape[:-1], k), idx.reshape(*query.shape[:-1], k)
 
-    def _check_queries(self, states, scores) -> tuple[np.ndarray, np.ndarray]:
+    def _check_queries(self, states: ArrayT, scores: ArrayT | np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
         query = _to_numpy(states, "states", np.float32)
         query_scores = _to_numpy(scores, "scores", np.float64)
         if query.ndim < 1 or query.shape[-1] != self.obs_dim:
@@ -267,7 +274,8 @@ def _search_chunked(index: faiss.Index, query: np.ndarray, k: int) -> tuple[np.n
     return dist, idx
 
 
-def _to_numpy(x, name: str, dtype: type | None = None) -> np.ndarray:
+def _to_numpy(x: np.ndarray | torch.Tensor, name: str, dtype: DTypeLike | None = None
+              ) -> np.ndarray:
     """numpy or torch -> contiguous numpy (CPU); dtype None keeps floats, ints become float32."""
     if torch.is_tensor(x):
         x = x.detach().cpu()

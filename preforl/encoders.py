@@ -15,6 +15,8 @@ the layout oneDNN's CPU convolutions run fastest in, so the weights are kept cha
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from torch import nn
 
@@ -28,10 +30,14 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 class ImageEncoder(nn.Module):
     """uint8 frames (..., H, W, 3) -> features (..., out_dim) through ``trunk``."""
 
+    pixel_mean: torch.Tensor
+    pixel_std: torch.Tensor
+
     def __init__(self, trunk: nn.Module, out_dim: int, mean: tuple[float, ...],
                  std: tuple[float, ...]) -> None:
         super().__init__()
-        self.trunk = trunk.to(memory_format=torch.channels_last)
+        # Module.to takes memory_format, which torch's overloads of it leave out
+        self.trunk = trunk.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self.out_dim = out_dim
         # Non-persistent: the trunk's state dict stays exactly torchvision's for resnet50.
         self.register_buffer("pixel_mean", 255 * torch.tensor(mean).view(1, 3, 1, 1),
@@ -43,7 +49,7 @@ class ImageEncoder(nn.Module):
         leading = frames.shape[:-3]
         x = frames.reshape(-1, *frames.shape[-3:]).permute(0, 3, 1, 2)
         x = (x.float() - self.pixel_mean) / self.pixel_std
-        return self.trunk(x).reshape(*leading, -1)
+        return cast(torch.Tensor, self.trunk(x).reshape(*leading, -1))
 
 
 def conv_trunk() -> nn.Sequential:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import gymnasium as gym
 import numpy as np
@@ -140,7 +140,9 @@ def _run_episodes(job: EvalJob) -> list[EpisodeRecord]:
             slots[i], observations[i] = _start(env, pending.pop(0))
         while any(slot is not None for slot in slots):
             active = [i for i, slot in enumerate(slots) if slot is not None]
-            batch = as_observations(np.stack([observations[i] for i in active])).to(device)
+            # an active slot's env has an observation
+            batch = as_observations(np.stack([cast(np.ndarray, observations[i])
+                                              for i in active])).to(device)
             with torch.no_grad(), inference_autocast(device, job.precision):
                 actions = policy.act(batch).cpu().numpy()
             for i, action in zip(active, actions, strict=True):

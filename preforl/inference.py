@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from contextlib import AbstractContextManager, nullcontext
-from typing import Any
+from typing import Any, cast
 
 import torch
 
@@ -22,7 +22,8 @@ def inference_layout(policy: MLPPolicy, precision: str, batch_size: int,
     kernel launches, and a bf16 policy runs under autocast as in training)."""
     if torch.device(device).type != "cpu":
         return policy.to(device)
-    policy.net = InferenceMLP(policy.net, precision, batch_size)
+    # net is still the policy's own nn.Sequential: a policy is laid out once
+    policy.net = InferenceMLP(cast(torch.nn.Sequential, policy.net), precision, batch_size)
     return policy
 
 
@@ -89,8 +90,8 @@ class PackedBf16Layer:
         self.activation = "relu" if relu else "none"
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.ops.mkldnn._linear_pointwise(x, self.weight, self.bias, self.activation,
-                                                  [], "")
+        return cast(torch.Tensor, torch.ops.mkldnn._linear_pointwise(
+            x, self.weight, self.bias, self.activation, [], ""))
 
 
 class PackedFp32Layer:
@@ -119,4 +120,5 @@ class RowMajorLayer:
 
 def bf16_kernels_available() -> bool:
     """Whether this CPU's oneDNN has bf16 matmul kernels (AVX-512 BF16 or AMX)."""
-    return torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    return cast(bool, torch.backends.mkldnn.is_available()
+                and torch.ops.mkldnn._is_mkldnn_bf16_supported())

@@ -12,7 +12,7 @@ paper allows feature-space distances for images; Table 11 uses ↓a only).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 import torch
 
@@ -56,7 +56,8 @@ class Segments:
         self.config = config
         self.device = device
         self.starts, self.lengths = dataset.starts, dataset.lengths
-        self.observations = (dataset.images if config.obs == "image" else
+        # PairSampler has checked that an obs=image dataset holds images
+        self.observations = (cast(torch.Tensor, dataset.images) if config.obs == "image" else
                              dataset.observations).to(device)
         self.actions = dataset.actions.to(device)
 

@@ -41,6 +41,9 @@ FIXED_VAR_STD = math.sqrt(0.5)  # the std implied by log π = -‖μ - a‖²
 
 
 class MLPPolicy(nn.Module):
+    action_center: torch.Tensor
+    action_half_range: torch.Tensor
+
     def __init__(
         self,
         obs_dim: int,
@@ -69,7 +72,8 @@ class MLPPolicy(nn.Module):
             width = size
         outputs = act_dim * (2 if kind == "gaussian" else 1)
         layers.append(nn.Linear(width, outputs))
-        self.net = nn.Sequential(*layers)
+        # nn.Sequential here; evaluation's inference_layout swaps in an InferenceMLP
+        self.net: nn.Module = nn.Sequential(*layers)
         low = torch.as_tensor(action_low, dtype=torch.float32)
         high = torch.as_tensor(action_high, dtype=torch.float32)
         self.register_buffer("action_center", (high + low) / 2)

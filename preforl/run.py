@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -58,7 +59,7 @@ def load_dataset(suite: Suite, task: str, *, collect_missing: bool = True,
 
 
 def evaluator(suite: Suite, task: str, config: TrainConfig, executor: Executor | None = None,
-              jobs: int = 1):
+              jobs: int = 1) -> Callable[[MLPPolicy], dict[str, float]]:
     """``policy -> eval metrics`` for the trainer: the suite's score on fixed episode seeds."""
     suite = suite.for_obs(config.obs)
     seeds = suite.eval_seeds(task, config.seed, config.eval_episodes)
@@ -83,7 +84,7 @@ def train_run(
     logger: Logger | None = None,
     executor: Executor | None = None,
     eval_jobs: int = 1,
-    device: str = "auto",
+    device: str | torch.device = "auto",
     progress: bool = False,
 ) -> dict[str, Any]:
     """Trains (resuming from ``out/checkpoint.pt`` if there is one), evaluates, writes and
@@ -93,7 +94,7 @@ def train_run(
     out = prepare_output_dir(out)
     finished = out / RESULT
     if finished.exists():
-        previous = json.loads(finished.read_text())
+        previous: dict[str, Any] = json.loads(finished.read_text())
         if previous["config"] == config.to_params() and previous["steps"] == config.steps:
             return previous  # this exact run already finished
     checkpoint = out / CHECKPOINT_NAME
@@ -134,7 +135,7 @@ def train_run(
 
 
 def evaluate_saved_run(run_dir: str | Path, *, episodes: int | None = None,
-                       device: str = "auto") -> dict[str, float]:
+                       device: str | torch.device = "auto") -> dict[str, float]:
     """Re-evaluates the policy saved in a run directory of ``train_run``, the policy on
     ``device`` (auto: a GPU if there is one)."""
     from preforl.suites import get_suite

@@ -131,6 +131,7 @@ class Trainer:
         the encoder has no batch norm (conv), per-chunk statistics where it has (resnet50, as
         ghost batch norm). The running statistics are updated once per chunk, in step 1."""
         encoder = self.policy.encoder
+        assert encoder is not None  # train_step chunks only a policy with an encoder
         chunks = frames.reshape(-1, *frames.shape[-3:]).split(chunk)
         with torch.no_grad(), self._autocast():
             features = torch.cat([encoder(part) for part in chunks]).reshape(*frames.shape[:-3], -1)
@@ -138,6 +139,7 @@ class Trainer:
         after_first_pass = [(buffer, buffer.clone()) for buffer in encoder.buffers()]
         loss, metrics = self.loss(batch, features=features)
         loss.backward()
+        assert features.grad is not None  # features requires grad and the loss uses it
         gradients = features.grad.reshape(-1, features.shape[-1]).split(chunk)
         for part, gradient in zip(chunks, gradients, strict=True):
             with self._autocast():

@@ -18,7 +18,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import gymnasium as gym
 import torch
@@ -58,8 +58,9 @@ def calibrate(suite: Suite, task: str, config: TrainConfig, threads: int) -> tup
         make_env = (suite.probe_env or suite.env_factory)(task)
         env = make_env()
         try:
-            obs_dim = int(env.observation_space.shape[0]) if config.obs == "state" else 0
-            act_dim = int(env.action_space.shape[0])
+            obs_dim = (int(cast(gym.spaces.Box, env.observation_space).shape[0])
+                       if config.obs == "state" else 0)
+            act_dim = int(cast(gym.spaces.Box, env.action_space).shape[0])
             limit = int(env.spec.max_episode_steps) if env.spec and env.spec.max_episode_steps \
                 else 1000
         finally:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import tempfile
 import time
 from functools import partial
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ray import tune
 
@@ -30,6 +30,9 @@ from tracking.mlflow_logger import (
     make_client,
 )
 from tracking.outbox import Outbox
+
+if TYPE_CHECKING:
+    from ray.tune.stopper import Stopper
 
 
 class MlflowSweepCallback(tune.Callback):
@@ -77,7 +80,8 @@ class MlflowSweepCallback(tune.Callback):
             self._runs[trial.trial_id] = run
         return self._runs[trial.trial_id]
 
-    def setup(self, **info: Any) -> None:
+    def setup(self, stop: Stopper | None = None, num_samples: int | None = None,
+              total_num_samples: int | None = None, **info: Any) -> None:
         self.parent  # noqa: B018  (fail before the first trial if tracking is unusable)
 
     def on_trial_result(self, iteration: int, trials: list, trial, result: dict, **info) -> None:

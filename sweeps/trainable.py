@@ -12,7 +12,7 @@ from __future__ import annotations
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import ray
 import torch
@@ -79,6 +79,6 @@ def train_trial(trial: dict[str, Any]) -> None:
         with tempfile.TemporaryDirectory() as folder:
             trainer.save(Path(folder) / CHECKPOINT_NAME)
             tune.report({**metrics, **info, **timing, "step": trainer.step,
-                         "history": trainer.logger.drain()},
+                         "history": cast(HistoryLogger, trainer.logger).drain()},
                         checkpoint=tune.Checkpoint.from_directory(folder))
         done = trainer.step >= config.steps

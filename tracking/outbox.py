@@ -73,6 +73,7 @@ class Outbox:
         deadline = time.monotonic() + timeout
         while not self.flush():
             if time.monotonic() > deadline:
+                assert self.outage_since is not None  # flush() returned False: an outage began
                 raise TrackingError(
                     f"the MLflow tracking server {self.tracking_uri} has not answered for "
                     f"{time.monotonic() - self.outage_since:.0f} s; {len(self.pending)} writes "
@@ -88,6 +89,7 @@ class Outbox:
         self._next_try = time.monotonic() + self.retry_every
 
     def _server_answers(self) -> bool:
+        assert self._health is not None  # asked only where there is a health URL
         try:
             with urllib.request.urlopen(self._health, timeout=5) as reply:
                 reply.read()

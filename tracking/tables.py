@@ -13,6 +13,7 @@ import math
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -153,7 +154,9 @@ def _columns(spec: TableSpec, paper: tuple[PaperCell, ...], ours: set[tuple]) ->
     paper's other methods last. A table's algorithms always have a column, runs or not."""
     paper_keys = list(dict.fromkeys(k for c in paper if (k := _paper_key(spec, c)) is not None))
     if spec.param:
-        groups = [(v, f"{'λ' if spec.param == 'lam' else spec.param}={_format_value(v)}", v)
+        # a swept parameter's columns are its values: numbers
+        groups = [(v, f"{'λ' if spec.param == 'lam' else spec.param}="
+                      f"{_format_value(cast(float, v))}", v)
                   for v in sorted({v for v, _ in ours} | set(paper_keys))]
     else:
         groups = [(a, PAPER_NAMES[a], PAPER_NAMES[a]) for a in spec.algos]

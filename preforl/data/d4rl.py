@@ -24,7 +24,8 @@ from __future__ import annotations
 import functools
 import json
 from collections.abc import Mapping
-from typing import Any
+from pathlib import Path
+from typing import Any, cast
 
 import gymnasium as gym
 import gymnasium_robotics
@@ -38,14 +39,14 @@ from preforl.errors import DatasetError
 gym.register_envs(gymnasium_robotics)
 
 
-def _metadata_file(dataset_id: str):
+def _metadata_file(dataset_id: str) -> Path:
     return dataset_path(dataset_id) / "data" / "metadata.json"
 
 
 @functools.lru_cache(maxsize=64)
 def _read_metadata(path: str, mtime_ns: int) -> dict[str, Any]:
     with open(path) as handle:
-        return json.load(handle)
+        return cast(dict[str, Any], json.load(handle))
 
 
 def dataset_metadata(dataset_id: str, missing_hint: str | None = None) -> dict[str, Any]:
@@ -84,8 +85,9 @@ class FlatGoalObservation(gym.ObservationWrapper):
         space = env.observation_space
         if not isinstance(space, gym.spaces.Dict):
             raise TypeError(f"FlatGoalObservation needs a Dict observation space, got {space}")
-        low = flatten_observations({k: s.low for k, s in space.spaces.items()})
-        high = flatten_observations({k: s.high for k, s in space.spaces.items()})
+        boxes = cast(dict[str, gym.spaces.Box], space.spaces)  # goal envs: a Dict of Boxes
+        low = flatten_observations({k: s.low for k, s in boxes.items()})
+        high = flatten_observations({k: s.high for k, s in boxes.items()})
         self.observation_space = gym.spaces.Box(low.astype(np.float64), high.astype(np.float64),
                                                 dtype=np.float64)
 
@@ -101,7 +103,8 @@ def make_env(spec_json: str, **kwargs: Any) -> gym.Env:
     return env
 
 
-def env_constructor(dataset_id: str, fallback_env_id: str, **kwargs: Any) -> functools.partial:
+def env_constructor(dataset_id: str, fallback_env_id: str, **kwargs: Any
+                    ) -> functools.partial[gym.Env]:
     """A picklable zero-argument constructor of ``dataset_id``'s evaluation environment."""
     return functools.partial(make_env, eval_spec_json(dataset_id, fallback_env_id), **kwargs)
 

@@ -37,7 +37,7 @@ class EpisodeStash:
         if not manifest.is_file() or manifest.read_text() != self.fingerprint:
             self.clear()
             return []
-        records = []
+        records: list[MinariEpisode] = []
         while (path := self._path(len(records))).is_file():
             records.append(_read(path))
         return records
@@ -51,7 +51,9 @@ class EpisodeStash:
                 manifest = self.folder / "fingerprint.json"
                 if not manifest.is_file():
                     _write_atomic(manifest, lambda f: f.write(self.fingerprint.encode()))
-                _write_atomic(self._path(index), lambda f: np.savez(f, **_arrays(record)))
+                # ignore: mypy matches **arrays against savez's allow_pickle: bool too
+                _write_atomic(self._path(index),
+                              lambda f: np.savez(f, **_arrays(record)))  # type: ignore[arg-type]
                 return
             except FileNotFoundError:
                 continue

@@ -52,7 +52,7 @@ from __future__ import annotations
 import importlib.metadata
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, SupportsFloat, cast
 
 import gymnasium as gym
 import gymnasium_robotics
@@ -116,12 +116,12 @@ class GoalCounting(gym.Wrapper):
 
     def __init__(self, env: gym.Env, start_cell: Cell | None = None) -> None:
         super().__init__(env)
-        box = env.observation_space
+        box: Any = env.observation_space  # a Dict of Boxes (observation, desired_goal, ...)
         low = np.concatenate([box["observation"].low, box["desired_goal"].low])
         high = np.concatenate([box["observation"].high, box["desired_goal"].high])
         self.observation_space = gym.spaces.Box(low, high, dtype=np.float64)
         self.start_cell = start_cell
-        self.planner = MazePlanner(env.unwrapped.maze)
+        self.planner = MazePlanner(cast(Any, env.unwrapped).maze)  # a PointMazeEnv (untyped)
         self._rng = np.random.default_rng()
         self.goals_reached = 0
         self._previous_success = False
@@ -141,7 +141,7 @@ class GoalCounting(gym.Wrapper):
         return flatten_observations(obs), info
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        base = self.env.unwrapped
+        base: Any = self.env.unwrapped  # a PointMazeEnv (gymnasium_robotics: untyped)
         goal_before = np.array(base.goal, copy=True)
         obs, reward, terminated, truncated, info = self.env.step(action)
         changed = not np.array_equal(base.goal, goal_before)
@@ -193,7 +193,7 @@ class _Trajectory:
         self.rewards: list[float] = []
         self.success: list[bool] = []
 
-    def add(self, action: np.ndarray, obs: Mapping[str, np.ndarray], reward: float,
+    def add(self, action: np.ndarray, obs: Mapping[str, np.ndarray], reward: SupportsFloat,
             success: bool) -> None:
         self.actions.append(action)
         for key, value in obs.items():
@@ -218,7 +218,7 @@ def generate(task: str, goals: int, *, seed: int = 0, noise: float = NOISE,
         raise ValueError(f"need goals >= 1 and noise >= 0, got {goals}, {noise}")
     cap = max_traj_steps or 10 * MAX_EPISODE_STEPS[task]
     env = gym.make(env_id(task), **ENV_KWARGS)
-    base = env.unwrapped  # no time limit: one continuing run
+    base: Any = env.unwrapped  # no time limit: one continuing run (a PointMazeEnv, untyped)
     rng = np.random.default_rng([int(seed), 1])
     controller = WaypointController(base.maze)
     records: list[MinariEpisode] = []
@@ -316,7 +316,8 @@ def relabel_goal(planner: MazePlanner, positions: np.ndarray, goal: np.ndarray,
     cells = [c for c in planner.free_cells if c != planner.cell_of(goal)]
     for _ in range(tries):
         cell = cells[int(rng.integers(len(cells)))]
-        new = planner.center(cell) + rng.uniform(-0.25, 0.25, 2) * planner.maze.maze_size_scaling
+        new: np.ndarray = (planner.center(cell)
+                           + rng.uniform(-0.25, 0.25, 2) * planner.maze.maze_size_scaling)
         if np.linalg.norm(positions - new, axis=1).min() > clearance:
             return new
     return None
@@ -331,7 +332,7 @@ def relabel(dataset: TrajectoryDataset, task: str, *, fraction: float = RELABEL_
     rng = np.random.default_rng([int(seed), 3])
     env = gym.make(env_id(task), **ENV_KWARGS)
     try:
-        planner = MazePlanner(env.unwrapped.maze)
+        planner = MazePlanner(cast(Any, env.unwrapped).maze)  # a PointMazeEnv (untyped)
     finally:
         env.close()
     target = max(1, round(fraction * len(episodes)))

@@ -124,6 +124,7 @@ class WaypointController:
         return planner.center(self._waypoint)
 
     def _off_path(self, here: Cell) -> bool:
+        assert self._waypoint is not None  # called once a waypoint is set
         wi, wj = self._waypoint
         return abs(here[0] - wi) + abs(here[1] - wj) > 1
 

@@ -45,7 +45,7 @@ from __future__ import annotations
 import importlib.metadata
 import json
 import warnings
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal, cast
 
 import gymnasium as gym
 import metaworld
@@ -68,12 +68,15 @@ from preforl.data.seeds import SEED_BLOCK as SEED_BLOCK  # re-exported: the shar
 from preforl.data.seeds import eval_seeds as eval_seeds
 from preforl.data.trajectories import DatasetError, TrajectoryDataset
 
+if TYPE_CHECKING:
+    from metaworld.sawyer_xyz_env import SawyerXYZEnv
+
 ENV_ID = "preforl/MetaWorld-v0"
 MAX_EPISODE_STEPS = 500
 HOLD_STEPS = 25
 DEMO_SEED_BASE = 0
 CAMERA = "corner2"
-RENDER_KWARGS = {"render_mode": "rgb_array", "camera_name": CAMERA, "width": IMAGE_SIZE,
+RENDER_KWARGS: dict[str, Any] = {"render_mode": "rgb_array", "camera_name": CAMERA, "width": IMAGE_SIZE,
                  "height": IMAGE_SIZE}
 
 
@@ -90,7 +93,7 @@ class SeededReset(gym.Wrapper):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        base = self.env.unwrapped
+        base = cast("SawyerXYZEnv", self.env.unwrapped)
         if seed is not None:
             base.np_random = np.random.default_rng(int(seed))
         base._freeze_rand_vec = False
@@ -103,14 +106,15 @@ class SeededReset(gym.Wrapper):
 
 def make_seeded_env(
     task: str,
-    render_mode: str | None = None,
+    render_mode: Literal["human", "rgb_array", "depth_array"] | None = None,
     camera_name: str | None = None,
     camera_id: int | None = None,
     width: int = 480,
     height: int = 480,
 ) -> gym.Env:
     """Entry point of ``preforl/MetaWorld-v0`` (no TimeLimit; ``gym.make`` adds it)."""
-    base = metaworld.ALL_V3_ENVIRONMENTS[env_name(task)](
+    # ignore: metaworld's __all__ is empty, so mypy sees none of its names as exported
+    base = metaworld.ALL_V3_ENVIRONMENTS[env_name(task)](  # type: ignore[attr-defined]
         render_mode=render_mode, camera_name=camera_name, camera_id=camera_id,
         width=width, height=height,
     )
@@ -153,9 +157,10 @@ def scripted_episode(
     obs, _ = env.reset(seed=seed)
     observations, actions, rewards, terms, truncs = [obs], [], [], [], []
     frames = [frame(env)] if render else []
-    infos: dict[str, list] = {}
+    infos: dict[str, list[Any]] = {}
     stop_at = None
-    low, high = env.action_space.low, env.action_space.high
+    action_space = cast(gym.spaces.Box, env.action_space)
+    low, high = action_space.low, action_space.high
     while True:
         # copy: some scripted policies edit the observation in place (door-open: pos[0] -= 0.05)
         action = np.clip(policy.get_action(obs.copy()), low, high).astype(np.float32)
@@ -221,12 +226,13 @@ def collect(
         return did
     seeds = demo_seeds(episodes, seed)
     render = obs == "image"
-    env_kwargs = {"task": task, **(RENDER_KWARGS if render else {})}
+    env_kwargs: dict[str, Any] = {"task": task, **(RENDER_KWARGS if render else {})}
     env = make_env(**env_kwargs)
     observation_space = env.observation_space
     if render:
         observation_space = gym.spaces.Dict({"image": frame_space(), "state": observation_space})
-    policy = ENV_POLICY_MAP[name]()
+    # ignore: mypy types the map's values as the abstract Policy; each is a concrete policy
+    policy = ENV_POLICY_MAP[name]()  # type: ignore[abstract]
     requirements = [f"metaworld=={importlib.metadata.version('metaworld')}",
                     f"mujoco=={importlib.metadata.version('mujoco')}"]
     stash = EpisodeStash(did, {"env_kwargs": env_kwargs, "requirements": requirements})

@@ -165,8 +165,8 @@ def write_dataset(
     *,
     env_id: str | None,
     env_kwargs: Mapping[str, Any] | None,
-    observation_space: gym.Space,
-    action_space: gym.Space,
+    observation_space: gym.Space[Any],
+    action_space: gym.Space[Any],
     description: str,
     algorithm_name: str | None = None,
     author: str = "preforl",
@@ -204,7 +204,7 @@ def write_dataset(
     return _build_and_publish(dataset_id, build)
 
 
-def _lossless(space: gym.Space) -> dict[str, bool]:
+def _lossless(space: gym.Space[Any]) -> dict[str, bool]:
     """Minari JPEG-encodes image spaces by default, which is lossy (frames come back off by a
     few levels on most pixels); frames are stored raw instead. Other datasets keep Minari's
     default, so their files (and digests) do not change."""

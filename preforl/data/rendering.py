@@ -12,10 +12,13 @@ interpreter exit, after EGL is torn down, prints EGL errors: envs that render mu
 from __future__ import annotations
 
 import os
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import gymnasium as gym
 import numpy as np
+
+if TYPE_CHECKING:
+    from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 
 IMAGE_SIZE = 84  # the paper's 84x84 RGB observations (section 4, MetaWorld)
 
@@ -32,7 +35,7 @@ def frame_space(height: int = IMAGE_SIZE, width: int = IMAGE_SIZE) -> gym.spaces
 
 def frame(env: gym.Env) -> np.ndarray:
     """The env's current RGB frame, uint8 (H, W, 3), top row first."""
-    return np.ascontiguousarray(env.render()[::-1])
+    return np.ascontiguousarray(cast(np.ndarray, env.render())[::-1])
 
 
 class RenderedObservation(gym.ObservationWrapper):
@@ -40,7 +43,8 @@ class RenderedObservation(gym.ObservationWrapper):
 
     def __init__(self, env: gym.Env) -> None:
         super().__init__(env)
-        self.observation_space = frame_space(env.unwrapped.height, env.unwrapped.width)
+        unwrapped = cast("MujocoEnv", env.unwrapped)  # MetaWorld's envs are MuJoCo envs
+        self.observation_space = frame_space(unwrapped.height, unwrapped.width)
 
     def observation(self, observation: Any) -> np.ndarray:
         return frame(self.env)
