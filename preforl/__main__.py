@@ -17,6 +17,8 @@ from preforl.config import at_least, field_help, parse_assignments
 from preforl.errors import ConfigError, PreforlError
 from preforl.suites import get_suite
 
+__all__ = ["main"]
+
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)

@@ -21,7 +21,9 @@ from typing import Any
 
 from preforl.errors import SuiteError
 
-__all__ = ["PROFILES", "SUITES", "SuiteSpec", "get_spec"]
+__all__ = ["ADROIT_ENVS", "ADROIT_KINDS", "ADROIT_TASKS", "ANTMAZE_TASKS", "MAZE2D_TASKS",
+           "METAWORLD_TASKS", "MUJOCO_ENVS", "MUJOCO_KINDS", "MUJOCO_TASKS", "PROFILES", "SUITES",
+           "SuiteSpec", "get_spec"]
 
 PROFILES = ("paper", "quick")
 

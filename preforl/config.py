@@ -17,6 +17,9 @@ from preforl.data.seeds import SEED_BLOCK
 from preforl.degrade_checks import margin_check, n_neighbors_check, nprobe_check, sigma_check
 from preforl.errors import ConfigError
 
+__all__ = ["ENCODERS", "OBSERVATIONS", "OPERATORS", "POLICIES", "PRECISIONS", "TrainConfig",
+           "at_least", "field_help", "field_names", "parse_assignments", "parse_value"]
+
 OPERATORS = ("action", "state", "action+state")
 POLICIES = ("fixed_var", "gaussian")
 PRECISIONS = ("fp32", "bf16")

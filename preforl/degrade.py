@@ -26,6 +26,8 @@ if TYPE_CHECKING:
 
 from preforl.degrade_checks import margin_check, n_neighbors_check, nprobe_check, sigma_check
 
+__all__ = ["MIN_IVF_POOL", "StateDegrader", "degrade_actions"]
+
 ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 
 INDEX_TYPES = ("ivfflat", "flat")

@@ -9,6 +9,8 @@ from __future__ import annotations
 import math
 from typing import Any, NamedTuple
 
+__all__ = ["RangeCheck", "margin_check", "n_neighbors_check", "nprobe_check", "sigma_check"]
+
 
 class RangeCheck(NamedTuple):
     """Whether a value is in its range, and the message that says the range (and the value)."""

@@ -23,6 +23,8 @@ from torch import nn
 from preforl.resnet import FEATURES as RESNET_FEATURES
 from preforl.resnet import ResNet50
 
+__all__ = ["ImageEncoder", "build_encoder", "conv_trunk"]
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 

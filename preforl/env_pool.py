@@ -17,6 +17,9 @@ from collections.abc import Callable
 
 import gymnasium as gym
 
+__all__ = ["POOLED_FACTORIES", "borrow_envs", "close_envs", "close_idle_envs", "idle_env_keys",
+           "keep_idle"]
+
 # Idle envs by factory (the factory's pickle), most recently used last.
 _IDLE_ENVS: OrderedDict[bytes, list[gym.Env]] = OrderedDict()
 POOLED_FACTORIES = 2
@@ -48,6 +51,12 @@ def keep_idle(key: bytes, envs: list[gym.Env]) -> None:
     _IDLE_ENVS[key] = envs
     while len(_IDLE_ENVS) > POOLED_FACTORIES:
         close_envs(_IDLE_ENVS.popitem(last=False)[1])
+
+
+def idle_env_keys() -> list[bytes]:
+    """The pool keys (factory pickles) of the factories whose envs are kept idle, least
+    recently used first."""
+    return list(_IDLE_ENVS)
 
 
 def close_idle_envs() -> None:

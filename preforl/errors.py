@@ -1,5 +1,7 @@
 """Errors that name the problem and the fix; the command line prints them without a traceback."""
 
+__all__ = ["ConfigError", "DatasetError", "PreforlError", "SuiteError"]
+
 
 class PreforlError(ValueError):
     """Bad input from the user: the message says what is wrong and how to fix it."""

@@ -23,6 +23,9 @@ from preforl.env_pool import borrow_envs, close_envs, keep_idle
 from preforl.inference import inference_autocast, inference_layout
 from preforl.policy import MLPPolicy, as_observations
 
+__all__ = ["EpisodeRecord", "EvalJob", "Executor", "LocalExecutor", "PolicySnapshot",
+           "evaluate_policy", "run_episodes"]
+
 
 @dataclass(frozen=True)
 class EpisodeRecord:

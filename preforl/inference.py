@@ -13,6 +13,9 @@ import torch
 
 from preforl.policy import MLPPolicy
 
+__all__ = ["InferenceMLP", "PackedBf16Layer", "PackedFp32Layer", "RowMajorLayer",
+           "bf16_kernels_available", "inference_autocast", "inference_layout"]
+
 
 def inference_layout(policy: MLPPolicy, precision: str, batch_size: int,
                      device: str | torch.device = "cpu") -> MLPPolicy:

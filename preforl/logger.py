@@ -9,6 +9,8 @@ import json
 from pathlib import Path
 from typing import Any, Protocol
 
+__all__ = ["JsonlLogger", "Logger", "NullLogger"]
+
 
 class Logger(Protocol):
     def log_params(self, params: dict[str, Any]) -> None: ...

@@ -25,6 +25,9 @@ from torch import nn
 
 from preforl.errors import PreforlError
 
+__all__ = ["Bottleneck", "FEATURES", "ResNet50", "WEIGHTS_ENV", "WEIGHTS_FILE",
+           "load_imagenet_weights", "weights_path"]
+
 WEIGHTS_FILE = "resnet50-11ad3fa6.pth"
 WEIGHTS_URL = f"https://download.pytorch.org/models/{WEIGHTS_FILE}"
 WEIGHTS_ENV = "PREFORL_RESNET50_WEIGHTS"

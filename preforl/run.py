@@ -26,6 +26,9 @@ from preforl.policy import MLPPolicy
 from preforl.suites import Suite
 from preforl.trainer import CHECKPOINT_NAME, Trainer, read_checkpoint, resolve_device
 
+__all__ = ["RESULT", "evaluate_saved_run", "evaluator", "load_dataset", "prepare_output_dir",
+           "set_threads", "train_run"]
+
 RESULT = "result.json"
 
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import torch
 
+__all__ = ["sample_segments"]
+
 
 def sample_segments(
     starts: torch.Tensor,

@@ -1,0 +1,1 @@
+__all__: list[str] = []  # no names of its own: each module lists its public names in __all__

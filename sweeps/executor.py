@@ -18,6 +18,8 @@ from ray import tune
 
 from preforl.evaluate import EpisodeRecord, EvalJob, run_episodes
 
+__all__ = ["RayExecutor", "trial_resources"]
+
 
 def trial_resources(cpus: int, gpus: float, eval_workers: int) -> tune.PlacementGroupFactory:
     """Bundle 0 trains (``cpus``, ``gpus``); one 1-CPU bundle per evaluation worker."""

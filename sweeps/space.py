@@ -17,6 +17,9 @@ from preforl.config import TrainConfig, parse_value
 from preforl.errors import ConfigError
 from preforl.suites import Suite
 
+__all__ = ["ABLATIONS", "DEFAULT_SEEDS", "GRIDS", "QUICK_TASKS", "TrialSpec", "ablation_grid",
+           "expand_trials", "parse_grids"]
+
 ABLATIONS = ("none", "sigma", "lambda", "k", "ratio")
 _SIGMA_METAWORLD = (0.005, 0.01, 0.02, 0.03, 0.05, 0.08)  # Figure 4 left: 0.5% ... 8%
 _SIGMA_OTHER = (0.005, 0.01, 0.02, 0.05)  # Figure 4 right (Adroit); used for the other suites

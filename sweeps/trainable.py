@@ -27,6 +27,8 @@ from preforl.trainer import CHECKPOINT_NAME, Trainer
 from sweeps.executor import RayExecutor
 from sweeps.space import TrialSpec
 
+__all__ = ["HistoryLogger", "train_trial"]
+
 
 class HistoryLogger(NullLogger):
     """Buffers train/eval metrics until the next report."""

@@ -203,7 +203,7 @@ def test_a_failed_job_closes_its_envs_and_pools_none(empty_pool):
     job = EvalJob(broken_pendulum, PolicySnapshot.of(make_policy(3, 1)), (1, 2), num_envs=2)
     with pytest.raises(RuntimeError, match="diverged"):
         run_episodes(job)
-    assert Recorded.closed == [True, True] and not env_pool._IDLE_ENVS
+    assert Recorded.closed == [True, True] and not env_pool.idle_env_keys()
 
 
 FACTORY_CALLS: list[int] = []
@@ -222,7 +222,7 @@ def test_a_factory_failing_mid_build_closes_the_envs_it_built(empty_pool):
     job = EvalJob(pendulum_then_failure, PolicySnapshot.of(make_policy(3, 1)), (1, 2), num_envs=2)
     with pytest.raises(RuntimeError, match="licence"):
         run_episodes(job)
-    assert Recorded.closed == [True] and not env_pool._IDLE_ENVS
+    assert Recorded.closed == [True] and not env_pool.idle_env_keys()
 
 
 class Rendering(Recorded):
@@ -238,7 +238,7 @@ def rendering_pendulum():
 def test_envs_that_render_are_closed_not_kept(empty_pool):
     job = EvalJob(rendering_pendulum, PolicySnapshot.of(make_policy(3, 1)), (1,), num_envs=1)
     assert run_episodes(job)[0].length == 200
-    assert Recorded.closed == [True] and not env_pool._IDLE_ENVS
+    assert Recorded.closed == [True] and not env_pool.idle_env_keys()
 
 
 def test_the_pool_keeps_the_most_recent_factories_and_skips_unpicklable_ones(empty_pool):
@@ -246,13 +246,13 @@ def test_the_pool_keeps_the_most_recent_factories_and_skips_unpicklable_ones(emp
     factories = [functools.partial(short_episodes, "Pendulum-v1", steps) for steps in (5, 6, 7)]
     for make_env in factories:
         run_episodes(EvalJob(make_env, policy, (1,), num_envs=1))
-    kept = [pickle.loads(key) for key in env_pool._IDLE_ENVS]
+    kept = [pickle.loads(key) for key in env_pool.idle_env_keys()]
     assert [f.args for f in kept] == [f.args for f in factories[-env_pool.POOLED_FACTORIES:]]
     local = lambda: gym.make("Pendulum-v1")  # noqa: E731  (a lambda does not pickle)
     records = run_episodes(EvalJob(local, policy, (1,), num_envs=1))
-    assert records[0].length == 200 and len(env_pool._IDLE_ENVS) == env_pool.POOLED_FACTORIES
+    assert records[0].length == 200 and len(env_pool.idle_env_keys()) == env_pool.POOLED_FACTORIES
     env_pool.close_idle_envs()
-    assert not env_pool._IDLE_ENVS
+    assert not env_pool.idle_env_keys()
 
 
 def test_in_process_evaluation_sends_its_device_with_every_job(monkeypatch):

@@ -26,7 +26,7 @@ class FlakyServer:
 @pytest.fixture
 def flaky(monkeypatch):
     server = FlakyServer()
-    monkeypatch.setattr(Outbox, "_server_answers", lambda self: server.up)
+    monkeypatch.setattr(Outbox, "server_answers", lambda self: server.up)
     return server
 
 

@@ -11,7 +11,8 @@ from preforl.__main__ import main
 from preforl.data import maze2d
 from preforl.data.maze_planner import MazePlanner, WaypointController
 from preforl.evaluate import EpisodeRecord
-from preforl.suites import get_suite, goals_score
+from preforl.scoring import goals_score
+from preforl.suites import get_suite
 
 GOALS = 6  # tiny datasets: a few reached goals
 

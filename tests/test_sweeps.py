@@ -183,7 +183,7 @@ def test_ray_executor_plays_the_first_job_here_and_the_others_as_tasks(local_ray
     env_pool.close_idle_envs()
     results = RayExecutor().map(run_episodes, jobs)
     # only the first job's envs were built (and kept) in this process
-    assert list(env_pool._IDLE_ENVS) == [pickle.dumps(jobs[0].make_env)]
+    assert env_pool.idle_env_keys() == [pickle.dumps(jobs[0].make_env)]
     env_pool.close_idle_envs()
     assert [[r.length for r in records] for records in results] == [[40, 40], [41, 41], [42]]
     assert results == LocalExecutor().map(run_episodes, jobs)  # the same episodes, bit for bit
@@ -192,6 +192,8 @@ def test_ray_executor_plays_the_first_job_here_and_the_others_as_tasks(local_ray
 
 def test_ray_executor_runs_its_local_job_on_its_device_and_cancels_the_tasks_if_it_fails(
         local_ray, monkeypatch):
+    import ray
+
     from sweeps import executor
 
     devices, cancelled = [], []
@@ -201,7 +203,7 @@ def test_ray_executor_runs_its_local_job_on_its_device_and_cancels_the_tasks_if_
         raise RuntimeError("the local job failed")
 
     monkeypatch.setattr(executor, "run_episodes", failing)
-    monkeypatch.setattr(executor.ray, "cancel", cancelled.append)
+    monkeypatch.setattr(ray, "cancel", cancelled.append)
     with pytest.raises(RuntimeError, match="the local job failed"):
         executor.RayExecutor(local_device="cuda:0").map(failing, pendulum_jobs())
     assert devices == ["cuda:0"] and len(cancelled) == 2

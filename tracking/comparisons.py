@@ -12,6 +12,8 @@ from tracking.results import RunResult
 from tracking.stats import compare
 from tracking.tables import PAPER_NAMES, TABLES
 
+__all__ = ["Comparison", "build_comparisons"]
+
 
 @dataclass(frozen=True)
 class Comparison:

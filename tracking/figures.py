@@ -16,6 +16,8 @@ from preforl.catalog import get_spec
 from tracking.results import RunResult
 from tracking.tables import PAPER_NAMES, mean_std
 
+__all__ = ["sigma_effect", "training_curves"]
+
 _COLOURS = {"preforl": "tab:blue", "bc": "tab:orange", "cpl": "tab:green"}
 _ORDER = {algo: i for i, algo in enumerate(_COLOURS)}
 _SCORE_LABEL = {"adroit": "normalized score", "maze2d": "goals per episode"}

@@ -21,6 +21,8 @@ from collections.abc import Callable, Iterator
 
 from tracking.mlflow_logger import TrackingError
 
+__all__ = ["Outbox"]
+
 log = logging.getLogger(__name__)
 
 # MLflow retries a request to a dead server for minutes (7 retries, backoff 2 s); the outbox
@@ -49,7 +51,7 @@ class Outbox:
         """Sends the queued writes in order; True when none is left. During an outage it tries
         again at most every ``retry_every`` seconds, and only once the server answers."""
         if self.outage_since is not None:
-            if time.monotonic() < self._next_try or not self._server_answers():
+            if time.monotonic() < self._next_try or not self.server_answers():
                 self._next_try = time.monotonic() + self.retry_every
                 return not self.pending
         while self.pending:
@@ -57,7 +59,7 @@ class Outbox:
                 with _quick_http_failures():
                     self.pending[0]()
             except Exception:
-                if self._health is None or self._server_answers():
+                if self._health is None or self.server_answers():
                     raise
                 self._start_outage()
                 return False
@@ -88,7 +90,8 @@ class Outbox:
                         "every %.0f s", self.tracking_uri, self.retry_every)
         self._next_try = time.monotonic() + self.retry_every
 
-    def _server_answers(self) -> bool:
+    def server_answers(self) -> bool:
+        """Whether the server's ``/health`` answers (asked only of an http(s) server)."""
         assert self._health is not None  # asked only where there is a health URL
         try:
             with urllib.request.urlopen(self._health, timeout=5) as reply:

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
+__all__ = ["PaperCell", "paper_cells", "table_cells"]
+
 PAPER_RESULTS = Path(__file__).with_name("paper_results.csv")
 
 

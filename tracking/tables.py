@@ -21,6 +21,9 @@ from preforl.catalog import get_spec
 from tracking.paper import PaperCell, table_cells
 from tracking.results import RunResult
 
+__all__ = ["Cell", "Column", "PAPER_NAMES", "TABLES", "Table", "TableSpec", "build_table",
+           "build_tables", "mean_std"]
+
 PAPER_NAMES = {"preforl": "PREFORL", "bc": "BC", "cpl": "CPL"}
 
 

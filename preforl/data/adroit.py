@@ -37,6 +37,9 @@ from preforl.data.trajectories import DatasetError, TrajectoryDataset
 from preforl.evaluate import EpisodeRecord
 from preforl.scoring import episode_summary
 
+__all__ = ["D4RL_REF_SCORES", "ENV_IDS", "TASKS", "dataset_id", "env_factory", "load",
+           "reference_scores", "score", "split", "success_rule"]
+
 ENV_IDS = {"pen": "AdroitHandPen-v1", "door": "AdroitHandDoor-v1",
            "hammer": "AdroitHandHammer-v1", "relocate": "AdroitHandRelocate-v1"}
 D4RL_REF_SCORES = {  # D4RL infos.py (min = random policy, max = expert), docs/architecture.md, "Scores"

@@ -27,6 +27,8 @@ from preforl.data import d4rl
 from preforl.data.minari_store import load_trajectories, success_from_infos_or_return
 from preforl.data.trajectories import DatasetError, TrajectoryDataset
 
+__all__ = ["ENV_IDS", "TASKS", "dataset_id", "env_factory", "load", "success_rule"]
+
 ENV_IDS = {"umaze-diverse": "AntMaze_UMaze-v4", "large-play": "AntMaze_Large-v4",
            "large-diverse": "AntMaze_Large_Diverse_GR-v4"}  # Minari's generation envs
 

@@ -32,9 +32,12 @@ import gymnasium_robotics
 import numpy as np
 from gymnasium.envs.registration import EnvSpec
 
-from preforl.data.minari_store import _missing, dataset_path, flatten_observations
+from preforl.data.minari_store import dataset_path, flatten_observations, missing_dataset_error
 from preforl.data.seeds import eval_seeds as eval_seeds  # re-exported: the shared range
 from preforl.errors import DatasetError
+
+__all__ = ["FlatGoalObservation", "dataset_metadata", "env_constructor", "eval_seeds",
+           "eval_spec_json", "make_env", "normalized_score", "reference_scores"]
 
 gym.register_envs(gymnasium_robotics)
 
@@ -55,7 +58,7 @@ def dataset_metadata(dataset_id: str, missing_hint: str | None = None) -> dict[s
     try:
         mtime = path.stat().st_mtime_ns
     except FileNotFoundError:
-        raise _missing(dataset_id, missing_hint) from None
+        raise missing_dataset_error(dataset_id, missing_hint) from None
     return _read_metadata(str(path), mtime)
 
 

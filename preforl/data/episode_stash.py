@@ -23,6 +23,8 @@ import numpy as np
 
 from preforl.data.minari_store import MinariEpisode, datasets_root
 
+__all__ = ["EpisodeStash"]
+
 STASH_FOLDER = ".preforl-partial"
 
 

@@ -72,6 +72,11 @@ from preforl.data.minari_store import (
 from preforl.data.seeds import eval_seeds as eval_seeds  # re-exported: the shared range
 from preforl.data.trajectories import DatasetError, Episode, TrajectoryDataset
 
+__all__ = ["GOAL_RADIUS", "GoalCounting", "MAX_EPISODE_STEPS", "RELABEL_CLEARANCE", "START_CELLS",
+           "TASKS", "collect", "collect_hint", "count_goal_contacts", "dataset_id", "env_id",
+           "eval_seeds", "generate", "is_contact", "load", "load_relabelled", "make_eval_env",
+           "relabel", "relabel_goal"]
+
 gym.register_envs(gymnasium_robotics)
 
 ENV_IDS = {"umaze": "PointMaze_UMaze-v3", "medium": "PointMaze_Medium-v3",

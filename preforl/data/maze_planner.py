@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+__all__ = ["Cell", "KD", "KP", "MazePlanner", "SWITCH_RADIUS", "WaypointController"]
+
 Cell = tuple[int, int]
 _MOVES: tuple[Cell, ...] = ((-1, 0), (1, 0), (0, -1), (0, 1))  # up, down, left, right
 

@@ -71,6 +71,10 @@ from preforl.data.trajectories import DatasetError, TrajectoryDataset
 if TYPE_CHECKING:
     from metaworld.sawyer_xyz_env import SawyerXYZEnv
 
+__all__ = ["ENV_ID", "EVAL_SEED_BASE", "MAX_EPISODE_STEPS", "SEED_BLOCK", "SeededReset", "TASKS",
+           "collect", "collect_hint", "dataset_id", "demo_seeds", "env_name", "eval_seeds", "load",
+           "make_env", "make_seeded_env", "scripted_episode"]
+
 ENV_ID = "preforl/MetaWorld-v0"
 MAX_EPISODE_STEPS = 500
 HOLD_STEPS = 25

@@ -45,6 +45,11 @@ from minari.namespace import create_namespace, list_local_namespaces
 
 from preforl.data.trajectories import DatasetError, Episode, TrajectoryDataset
 
+__all__ = ["MinariEpisode", "SuccessRule", "combine_datasets", "dataset_digest", "dataset_exists",
+           "dataset_path", "datasets_root", "flatten_observations", "load_trajectories",
+           "missing_dataset_error", "success_from_infos", "success_from_infos_or_return",
+           "success_from_return", "write_dataset"]
+
 _TMP_PREFIX = ".preforl-tmp-"
 _STALE_TMP_S = 24 * 3600  # temp folders older than this are leftovers of killed writers
 _ENV_LOCK = threading.Lock()  # the temp root is selected through MINARI_DATASETS_PATH
@@ -247,7 +252,7 @@ def combine_datasets(
         try:
             sources.append(minari.load_dataset(source, download=False))
         except FileNotFoundError:
-            raise _missing(source, missing_hint) from None
+            raise missing_dataset_error(source, missing_hint) from None
 
     def build(tmp_root: Path) -> None:
         (tmp_root / dataset_id).parent.mkdir(parents=True, exist_ok=True)
@@ -296,7 +301,8 @@ def success_from_infos_or_return(eta: float) -> SuccessRule:
     return rule
 
 
-def _missing(dataset_id: str, missing_hint: str | None) -> DatasetError:
+def missing_dataset_error(dataset_id: str, missing_hint: str | None) -> DatasetError:
+    """The error for a dataset that is not on disk: where it was looked for, how to make it."""
     fix = missing_hint or f"minari download {dataset_id}"
     return DatasetError(
         f"Minari dataset {dataset_id!r} is not on disk: searched {dataset_path(dataset_id)} "
@@ -314,7 +320,7 @@ def load_trajectories(
     try:
         dataset = minari.load_dataset(dataset_id, download=False)
     except FileNotFoundError:
-        raise _missing(dataset_id, missing_hint) from None
+        raise missing_dataset_error(dataset_id, missing_hint) from None
     space = dataset.action_space
     if not isinstance(space, gym.spaces.Box):
         raise DatasetError(f"dataset {dataset_id!r} has a {type(space).__name__} action space; "
@@ -346,7 +352,7 @@ def dataset_digest(dataset_id: str, *, missing_hint: str | None = None) -> str:
     """First 16 hex digits of a sha256 over the dataset's files (relative names and bytes)."""
     data = dataset_path(dataset_id) / "data"
     if not data.is_dir():
-        raise _missing(dataset_id, missing_hint)
+        raise missing_dataset_error(dataset_id, missing_hint)
     digest = hashlib.sha256()
     for file in sorted(p for p in data.rglob("*") if p.is_file()):
         digest.update(file.relative_to(data).as_posix().encode() + b"\0")

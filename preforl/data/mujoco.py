@@ -40,6 +40,10 @@ from preforl.data.trajectories import DatasetError, TrajectoryDataset
 from preforl.evaluate import EpisodeRecord
 from preforl.scoring import episode_summary
 
+__all__ = ["ENV_IDS", "TABLE13_THRESHOLDS", "TASKS", "dataset_id", "download_hint",
+           "ensure_dataset", "env_factory", "episode_returns", "load", "published_ids",
+           "return_threshold", "score", "source_ids", "split"]
+
 ENV_IDS = {"halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5", "hopper": "Hopper-v5"}
 PERCENTILE = 75.0
 TABLE13_THRESHOLDS = {  # D4RL -v2 datasets (paper appendix H.4, Table 13)

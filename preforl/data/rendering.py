@@ -20,6 +20,8 @@ import numpy as np
 if TYPE_CHECKING:
     from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 
+__all__ = ["IMAGE_SIZE", "RenderedObservation", "enable_egl", "frame", "frame_space"]
+
 IMAGE_SIZE = 84  # the paper's 84x84 RGB observations (section 4, MetaWorld)
 
 

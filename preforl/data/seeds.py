@@ -7,6 +7,8 @@ seed, so evaluation never replays a demonstration's start and run seeds never sh
 
 from __future__ import annotations
 
+__all__ = ["EVAL_SEED_BASE", "SEED_BLOCK", "eval_seeds", "seed_block"]
+
 EVAL_SEED_BASE = 1_000_000
 SEED_BLOCK = 10_000
 
