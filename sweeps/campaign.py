@@ -18,6 +18,10 @@ A campaign file::
     ablation = "none"
     set = { policy = "gaussian" }     # --set name=value
     grid = { sigma = [0.005, 0.01] }  # --grid name=v1,v2
+    # or a search (sweeps/search.py): search = "random" | "optuna", space = { sigma =
+    # "loguniform:0.005:0.08", hidden = "choice:256,256;1024,1024" }, num_samples = 20,
+    # max_concurrent, search_seed, objective = "mean" | "iqm", scheduler = "asha",
+    # grace_period, reduction_factor
     eval_episodes = 50
     note = "why this sweep is here"
 
@@ -42,8 +46,11 @@ __all__ = ["CAMPAIGNS_DIR", "Campaign", "CampaignSweep", "CampaignState", "load_
 
 CAMPAIGNS_DIR = Path(__file__).resolve().parent / "campaigns"
 _TOP_KEYS = {"description", "defaults", "sweep"}
+# A search's options (sweeps/search.py), as --search, --num-samples, ...; space is a table
+_SEARCH_KEYS = ("search", "space", "num_samples", "max_concurrent", "search_seed", "objective",
+                "scheduler", "grace_period", "reduction_factor")
 _SWEEP_KEYS = {"name", "suite", "tasks", "algos", "ablation", "seeds", "profile", "set", "grid",
-               "eval_episodes", "note"}
+               "eval_episodes", "note", *_SEARCH_KEYS}
 
 
 @dataclass(frozen=True)
@@ -141,6 +148,7 @@ def _argv(options: dict[str, Any]) -> list[str]:
                 raise ConfigError(f"key {key} must be a whole number, got "
                                   f"{options[key]!r}")
             argv += [f"--{key.replace('_', '-')}", str(options[key])]
+    argv += _search_argv(options)
     for key, flag in (("set", "--set"), ("grid", "--grid")):
         table = options.get(key, {})
         if not isinstance(table, dict):
@@ -155,6 +163,32 @@ def _argv(options: dict[str, Any]) -> list[str]:
                 argv += [flag, f"{name}={joiner.join(_value(v) for v in value)}"]
             else:
                 argv += [flag, f"{name}={_value(value)}"]
+    return argv
+
+
+def _search_argv(options: dict[str, Any]) -> list[str]:
+    """A sweep's search keys as sweeps/run.py arguments (checked there, before anything runs)."""
+    argv = []
+    for key in ("search", "objective", "scheduler"):
+        if key in options:
+            if not isinstance(options[key], str):
+                raise ConfigError(f"key {key} must be a string, got {options[key]!r}")
+            argv += [f"--{key}", options[key]]
+    for key in ("num_samples", "max_concurrent", "search_seed", "grace_period",
+                "reduction_factor"):
+        if key in options:
+            value = options[key]
+            whole = key != "reduction_factor"
+            if isinstance(value, bool) or not isinstance(value, int if whole else int | float):
+                raise ConfigError(f"key {key} must be a {'whole ' if whole else ''}number, got "
+                                  f"{value!r}")
+            argv += [f"--{key.replace('_', '-')}", str(value)]
+    space = options.get("space", {})
+    if not isinstance(space, dict) or not all(isinstance(v, str) for v in space.values()):
+        raise ConfigError("key space must be a table of distributions, e.g. space = { sigma = "
+                          "\"loguniform:0.005:0.08\" }")
+    for name, dist in space.items():
+        argv += ["--space", f"{name}={dist}"]
     return argv
 
 

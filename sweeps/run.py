@@ -26,7 +26,12 @@ from preforl.config import at_least, parse_assignments  # noqa: E402
 from preforl.data.minari_store import datasets_root  # noqa: E402
 from preforl.errors import ConfigError, DatasetError, PreforlError  # noqa: E402
 from preforl.suites import Suite, get_suite  # noqa: E402
-from sweeps.search import add_search_arguments, check_grid_arguments  # noqa: E402
+from sweeps.search import (  # noqa: E402
+    add_search_arguments,
+    check_grid_arguments,
+    plan_search,
+    planned_runs,
+)
 from sweeps.space import (  # noqa: E402
     ABLATIONS,
     DEFAULT_SEEDS,
@@ -74,8 +79,6 @@ def plan_sweep(args: argparse.Namespace) -> SweepPlan:
     if unknown:
         raise ConfigError(f"unknown algo {', '.join(unknown)}; valid: {', '.join(ALGORITHMS)}")
     if args.search != "grid":  # a search of --space, each configuration over seeds: sweeps/search.py
-        from sweeps.search import planned_runs, plan_search
-
         search = plan_search(args, suite, tasks, algos, DEFAULT_SEEDS[args.profile]
                              if args.seeds is None else args.seeds)
         return SweepPlan(suite, tasks, planned_runs(search), args.experiment or

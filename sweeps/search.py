@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import importlib.util
+import itertools
 import json
 import math
 from dataclasses import dataclass, field
@@ -307,10 +308,30 @@ def check_grid_arguments(args: argparse.Namespace) -> None:
                           f"seed")
 
 
+def _check_probes(suite: Suite, profile: str, fixed: dict[str, Any], dist: Dist,
+                  others: list[Dist]) -> None:
+    """Each probe of ``dist`` (bounds, middle, choices) must make a valid config with some
+    probes of the other searched hyperparameters (coupled ones, like k and window, may each
+    be valid on their own); the first error found is the message."""
+    combos = list(itertools.islice(itertools.product(*(o.probes() for o in others)), 4096))
+    for value in dist.probes():
+        first: ConfigError | None = None
+        for combo in combos:
+            values = {o.name: v for o, v in zip(others, combo, strict=True)}
+            try:
+                suite.config(profile, **{**fixed, **values, dist.name: value})
+                break
+            except ConfigError as error:
+                first = first or error
+        else:
+            raise ConfigError(f"--space {dist.text}: {first}")
+
+
 def plan_search(args: argparse.Namespace, suite: Suite, tasks: list[str], algos: list[str],
                 seeds: int) -> SearchPlan:
     """Validates a search's options; raises ConfigError with one line on the first problem."""
     what = f"--search {args.search}"
+    algos = algos if args.algos else ["preforl"]  # a search's default: PREFORL's space
     if len(algos) != 1:
         raise ConfigError(f"{what} searches one algorithm's hyperparameters; pass one with "
                           f"--algos (got {','.join(algos)})")
@@ -350,11 +371,8 @@ def plan_search(args: argparse.Namespace, suite: Suite, tasks: list[str], algos:
     base = suite.config(args.profile, **fixed, algo=algo)  # a bad --set fails here
     fixed = {name: getattr(base, name) for name in fixed}  # typed
     for dist in space.values():
-        for value in dist.probes():
-            try:
-                suite.config(args.profile, **{**fixed, dist.name: value, "algo": algo})
-            except ConfigError as error:
-                raise ConfigError(f"--space {dist.text}: {error}") from None
+        _check_probes(suite, args.profile, {**fixed, "algo": algo}, dist,
+                      [d for d in space.values() if d is not dist])
     if not base.eval_episodes:
         raise ConfigError(f"{what} judges configurations by their evaluation score: "
                           f"eval_episodes must be > 0")

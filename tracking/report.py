@@ -33,6 +33,7 @@ from tracking.render import (
     write_table_csv,
 )
 from tracking.results import LoadedRuns, load_runs
+from tracking.search_report import add_search_sections
 from tracking.tables import TABLES, Table, build_tables
 
 
@@ -85,6 +86,7 @@ def build_report(tracking_uri: str, experiments: list[str], out: str | Path, *,
     title = f"PREFORL report: {', '.join(experiments)}"
     report.markdown.write_text(_markdown(report, title, tracking_uri))
     report.html.write_text(_html(report, title, tracking_uri))
+    add_search_sections(client, runs, out, report.markdown, report.html)  # search sweeps' section
     if log_to_mlflow:
         for run_id in runs.parent_run_ids:
             MlflowLogger(client, run_id).log_artifact(out, schema.ARTIFACT_REPORT)

@@ -43,6 +43,9 @@ class LoadedRuns:
     results: list[RunResult]
     parent_run_ids: list[str]  # the sweeps' parent runs, where the report is logged
     skipped: Counter = field(default_factory=Counter)  # reason -> number of trial runs
+    # FINISHED runs of search configurations a scheduler stopped early (tag stopped_at_step):
+    # not in ``results``, so no table counts them as run to the end; the search section does
+    stopped: list[Run] = field(default_factory=list)
 
     @property
     def skipped_text(self) -> str:
@@ -72,6 +75,9 @@ def load_runs(client: MlflowClient, experiments: list[str]) -> LoadedRuns:
             loaded.skipped["not a trial run"] += 1
         elif run.info.status != "FINISHED":
             loaded.skipped[run.info.status.lower()] += 1
+        elif schema.STOPPED_AT in tags:
+            loaded.skipped["stopped early by the scheduler"] += 1
+            loaded.stopped.append(run)
         else:
             curve = _score_curve(client, run.info.run_id)
             if not curve:

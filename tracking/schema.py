@@ -12,9 +12,9 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Any
 
-__all__ = ["ARTIFACT_CHECKPOINT", "ARTIFACT_CONFIG", "ARTIFACT_REPORT", "DATASET_ID", "ERROR",
-           "GIT_COMMIT", "PROFILE", "RUN_INFO", "SCORE", "SEED", "SWEEP", "SWEPT", "TRIAL_KEY",
-           "TRIAL_TAGS", "swept_names", "trial_tags"]
+__all__ = ["ARTIFACT_CHECKPOINT", "ARTIFACT_CONFIG", "ARTIFACT_REPORT", "CONFIG", "DATASET_ID",
+           "ERROR", "GIT_COMMIT", "PROFILE", "RUN_INFO", "SCORE", "SEED", "STOPPED_AT",
+           "STOPPED_BY", "SWEEP", "SWEPT", "TRIAL_KEY", "TRIAL_TAGS", "swept_names", "trial_tags"]
 
 SWEEP = "sweep"  # parent run: the sweep's name
 TRIAL_KEY = "trial_key"  # child run: the trial's name (suite, task, algo, swept values, seed)
@@ -24,6 +24,11 @@ PROFILE = "profile"
 SWEPT = "swept"  # the hyperparameters the sweep varies, comma-separated
 GIT_COMMIT = "git_commit"
 ERROR = "error"  # a failed trial's last error
+# A search's member runs (sweeps/search.py): the configuration they belong to, and where the
+# scheduler stopped it early (such runs are FINISHED but never counted as run to the end).
+CONFIG = "config"  # the configuration's name, shared by its (task, seed) runs
+STOPPED_BY = "stopped_by"  # the scheduler that stopped the configuration early (asha)
+STOPPED_AT = "stopped_at_step"  # the gradient step it was stopped at
 RUN_INFO = ("dataset_id", "node_id", "device", "gpu_ids")  # where a trial ran (its reports)
 DATASET_ID = "dataset_id"  # param: the Minari dataset a trial trained on
 SCORE = "eval/score"

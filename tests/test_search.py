@@ -1,0 +1,471 @@
+"""Searches (sweeps/search.py, sweeps/search_tune.py, sweeps/grouped.py): spaces validated
+before Ray starts, configurations named from their values, searchers that resume where they
+stopped, and the trainable that trains a configuration's seeds in turn. The searches on local
+2-core Ray (random, Optuna, ASHA, a SIGKILLed and resumed search) are at the end."""
+
+import contextlib
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from mlflow import MlflowClient
+
+from preforl.suites import get_suite
+from sweeps.run import main, parser, plan_sweep
+from sweeps.search import GroupSpec, parse_space
+
+ROOT = Path(__file__).resolve().parents[1]
+BASE = ["--suite", "metaworld", "--tasks", "button-press", "--profile", "quick",
+        "--set", "steps=20", "eval_every=10", "batch_size=8", "log_every=5", "--eval-episodes", "2"]
+TINY = [*BASE, "--set", "hidden=16,16", "k=20", "window=40"]
+SEARCH = [*TINY, "--search", "random", "--space", "sigma=loguniform:0.005:0.5",
+          "lam=uniform:0.25:1"]
+
+
+def plan(argv):
+    return plan_sweep(parser().parse_args(argv))
+
+
+# -- spaces: every bad one is refused with one line, before Ray starts -------------------------
+@pytest.mark.parametrize("argv, fragment", [
+    (["--space", "sigma=uniform:0.01"], "--space sigma=uniform:0.01: expected NAME=uniform:LO:HI"),
+    (["--space", "sigma=normal:0:1"], "unknown distribution 'normal'; valid: uniform, loguniform"),
+    (["--space", "sigmaa=uniform:0:1"], "unknown hyperparameter sigmaa; valid names:"),
+    (["--space", "lam=uniform:0.5:2"], "--space lam=uniform:0.5:2: lam must be in (0, 1], got 2.0"),
+    (["--space", "sigma=uniform:0.05:0.01"], "needs LO < HI"),
+    (["--space", "sigma=loguniform:0:0.1"], "loguniform needs 0 < LO"),
+    (["--space", "sigma=uniform:a:0.1"], "uniform bounds must be numbers, got 'a'"),
+    (["--space", "k=uniform:10:50"], "k is a whole number; use k=int:LO:HI or choice"),
+    (["--space", "k=int:10.5:20"], "int bounds must be whole numbers"),
+    (["--space", "k=int:150:300"], "window must be >= k"),
+    (["--space", "ratio=uniform:1:10"], "ratio must be a positive integer or inf, got 5.5"),
+    (["--space", "policy=uniform:0:1"], "policy is a str, not a number; search it with "
+                                        "policy=choice:A,B"),
+    (["--space", "operators=choice:action,bogus"], "operators must be one of"),
+    (["--space", "sigma=choice:0.01"], "choice needs two or more values"),
+    (["--space", "sigma=choice:0.01,0.010"], "a value is listed twice"),
+    (["--space", "k=choice:20,x"], "k='x' is not a valid int"),
+    (["--space", "seed=int:0:3"], "seed is set by --seeds, not searched"),
+    (["--space", "steps=int:10:20"], "steps is a trial's budget or schedule"),
+    (["--space", "sigma=uniform:0.01:0.1", "sigma=uniform:0.01:0.2"], "sigma is given twice"),
+    (["--space", "alpha=uniform:0.01:0.1", "--set", "alpha=0.1"],
+     "alpha is both searched (--space) and fixed with --set"),
+    ([], "--search random needs the space to search"),
+    (["--space", "sigma=uniform:0.01:0.1", "--algos", "preforl,bc"],
+     "searches one algorithm's hyperparameters"),
+    (["--space", "sigma=uniform:0.01:0.1", "--grid", "lam=0.5,1"], "--grid is for grid sweeps"),
+    (["--space", "sigma=uniform:0.01:0.1", "--ablation", "lambda"], "--ablation lambda is a grid"),
+    (["--space", "sigma=uniform:0.01:0.1", "--scheduler", "asha", "--set", "eval_every=0"],
+     "--scheduler asha stops configurations at evaluation points"),
+    (["--space", "sigma=uniform:0.01:0.1", "--scheduler", "asha", "--grace-period", "50"],
+     "--grace-period 50 is beyond the configurations' 20 steps"),
+    (["--space", "sigma=uniform:0.01:0.1", "--grace-period", "10"], "pass --scheduler asha"),
+])
+def test_each_bad_search_gets_one_line_before_ray_starts(argv, fragment, capsys, tmp_path):
+    assert main([*BASE, "--search", "random", *argv, "--storage", str(tmp_path / "ray")]) == 2
+    err = capsys.readouterr().err
+    assert fragment in err
+    assert err.count("\n") == 1 and err.startswith("error: ")
+    assert not (tmp_path / "ray").exists()
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["--space", "sigma=uniform:0.01:0.1"], "--space take effect with --search random or optuna"),
+    (["--num-samples", "4", "--scheduler", "asha"], "--num-samples, --scheduler take effect"),
+])
+def test_a_grid_sweep_refuses_the_search_options(argv, fragment, capsys, tmp_path):
+    assert main([*TINY, *argv, "--storage", str(tmp_path / "ray")]) == 2
+    assert fragment in capsys.readouterr().err
+
+
+def test_space_values_are_typed_and_the_paper_setting_comes_first():
+    space = parse_space(["hidden=choice:16,16;32,32", "k=int:10:30", "ratio=choice:1,inf"])
+    assert space["hidden"].choices == ("16,16", "32,32") and space["k"].low == 10
+    searched = plan([*BASE, "--set", "k=20", "window=40", "--search", "random", "--space",
+                     "sigma=loguniform:0.005:0.5", "lam=uniform:0.25:1",
+                     "hidden=choice:16,16;32,32", "--seeds", "3"])
+    search = searched.search
+    assert search.first_point is None  # the profile's hidden (256,256,256) is not a choice
+    searched = plan([*BASE, "--set", "k=20", "window=40", "--search", "random", "--space",
+                     "sigma=loguniform:0.005:0.5", "lam=uniform:0.25:1",
+                     "hidden=choice:16,16;256,256,256", "--seeds", "3"])
+    search = searched.search
+    assert search.first_point == {"sigma": 0.01, "lam": 0.5, "hidden": "256,256,256"}
+    assert searched.experiment == "metaworld-random-quick"
+    assert [t.key for t in searched.trials[:3]] == [
+        f"metaworld-button-press-preforl-sigma=0.01-lam=0.5-hidden=256x256x256-"
+        f"{search.group.digest(search.first_point)}-seed{s}" for s in range(3)]
+    assert len(searched.trials) == 10 * 3  # --num-samples 10 (default) x 3 seeds, planned
+    assert searched.trials[3].key == "metaworld-button-press-preforl-search1-seed0"
+    outside = plan([*TINY, "--search", "random", "--space", "sigma=uniform:0.1:0.5"]).search
+    assert outside.first_point is None and "sigma=0.01" in outside.note
+
+
+def test_configuration_names_come_from_the_values_and_never_collide():
+    group = GroupSpec("metaworld", ("door-open", "hammer"), "preforl", "quick", 2,
+                      ("sigma", "hidden"), {"steps": 20})
+    a, b = {"sigma": 0.012341, "hidden": "16,16"}, {"sigma": 0.012342, "hidden": "16,16"}
+    assert group.key(a).startswith("metaworld-preforl-sigma=0.0123-hidden=16x16-")
+    assert group.key(a) != group.key(b)  # rounded alike, told apart by the digest
+    assert group.key(a) == group.key(dict(a))
+    members = group.members(a)
+    assert [(m.task, m.seed) for m in members] == [("door-open", 0), ("door-open", 1),
+                                                   ("hammer", 0), ("hammer", 1)]
+    assert members[3].key == group.key(a).replace("metaworld-", "metaworld-hammer-", 1) + "-seed1"
+    assert members[0].values == {"steps": 20, "sigma": 0.012341, "hidden": (16, 16),
+                                 "algo": "preforl", "seed": 0}
+    assert members[0].ablation == "search" and members[0].swept == {"sigma": 0.012341,
+                                                                     "hidden": (16, 16)}
+
+
+CAMPAIGN = """
+[[sweep]]
+name = "searched"
+suite = "metaworld"
+tasks = ["button-press"]
+profile = "quick"
+seeds = 2
+eval_episodes = 2
+set = { steps = 20, eval_every = 10, hidden = [16, 16], batch_size = 8, k = 20, window = 40 }
+search = "optuna"
+space = { sigma = "loguniform:0.005:0.5", lam = "uniform:0.25:1" }
+num_samples = 3
+scheduler = "asha"
+grace_period = 10
+reduction_factor = 3
+"""
+
+
+def test_a_campaign_sweep_takes_the_search_keys_and_its_dry_run_counts_the_runs(
+        tmp_path, capsys, monkeypatch):
+    import ray
+
+    from sweeps.campaign import load_campaign
+
+    path = tmp_path / "tiny.toml"
+    path.write_text(CAMPAIGN)
+    sweep = load_campaign(str(path)).sweeps[0]
+    assert sweep.argv[sweep.argv.index("--search") + 1] == "optuna"
+    assert "sigma=loguniform:0.005:0.5" in sweep.argv and "--reduction-factor" in sweep.argv
+    monkeypatch.setenv("PREFORL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
+    assert main(["--campaign", str(path), "--dry-run", "--storage", str(tmp_path / "ray")]) == 0
+    out = capsys.readouterr().out
+    assert "sweep tiny-searched: 6 trials" in out  # 3 configurations x 2 seeds
+    assert "metaworld-button-press-preforl-search2-seed1" in out
+    assert "tiny: 6 trials" in out and not ray.is_initialized()
+    path.write_text(CAMPAIGN.replace('"loguniform:0.005:0.5"', '"loguniform:0:0.5"'))
+    assert main(["--campaign", str(path), "--storage", str(tmp_path / "ray")]) == 2
+    err = capsys.readouterr().err
+    assert "sweep 'searched'" in err and "loguniform needs 0 < LO" in err
+    path.write_text(CAMPAIGN.replace("num_samples = 3", "num_samples = \"3\""))
+    assert main(["--campaign", str(path), "--storage", str(tmp_path / "ray")]) == 2
+    assert "key num_samples must be a whole number" in capsys.readouterr().err
+
+
+def test_asha_rungs_are_saved_and_restored_by_the_scheduler_state_callback():
+    from types import SimpleNamespace
+
+    from ray.tune.schedulers import ASHAScheduler, TrialScheduler
+
+    from sweeps.search_tune import SchedulerState
+
+    def asha():
+        return ASHAScheduler(time_attr="step", metric="objective", mode="max", max_t=40,
+                             grace_period=10, reduction_factor=2)
+
+    before = asha()
+    bracket = before._brackets[0]
+    for name, score in (("a", 90.0), ("b", 10.0)):
+        trial = SimpleNamespace(trial_id=name)
+        before._trial_info[name] = bracket
+        bracket.on_result(trial, 10, score)
+    state = SchedulerState(before).get_state()
+    after = asha()
+    SchedulerState(after).set_state(state)
+    rung = after._brackets[0]._rungs[-1]  # the first rung (rungs are kept in reverse)
+    assert rung[0] == 10 and rung[1] == {"a": 90.0, "b": 10.0}
+    # a newcomer below the restored rung's median is stopped; against empty rungs it would go on
+    newcomer = SimpleNamespace(trial_id="c")
+    assert after._brackets[0].on_result(newcomer, 10, 20.0) == TrialScheduler.STOP
+    assert asha()._brackets[0].on_result(newcomer, 10, 20.0) == TrialScheduler.CONTINUE
+
+
+# -- searchers: deterministic, distinct, restorable -------------------------------------------
+def tune_space(search_plan):
+    from sweeps.search_tune import domain
+
+    return {"group": search_plan.group.as_dict(), "cpus": 1, "eval_workers": 1,
+            **{n: domain(d) for n, d in search_plan.space.items()}}
+
+
+def suggest_keys(searcher, search_plan, n, start=0):
+    group = search_plan.group
+    keys = []
+    for i in range(start, start + n):
+        config = searcher.suggest(f"t{i}")
+        keys.append(group.key(group.params(config)))
+    return keys
+
+
+@pytest.mark.parametrize("kind", ["random", "optuna"])
+def test_a_restored_searcher_suggests_what_a_straight_one_would(kind, tmp_path):
+    from sweeps.search_tune import searcher
+
+    search_plan = plan([*SEARCH, "--search", kind, "--search-seed", "3"]).search
+    space = tune_space(search_plan)
+
+    def fresh():
+        s = searcher(search_plan)
+        s.set_search_properties("objective", "max", space)
+        return s
+
+    straight = suggest_keys(fresh(), search_plan, 5)
+    assert len(set(straight)) == 5
+    assert straight[0] == search_plan.group.key(search_plan.first_point)  # the paper's first
+    interrupted = fresh()
+    assert suggest_keys(interrupted, search_plan, 2) == straight[:2]
+    # saved as Tune saves it: the wrappers' get_state, the base searcher's save_to_dir
+    state = interrupted.get_state()
+    interrupted.searcher.save_to_dir(str(tmp_path), "s")
+    restored = fresh()
+    restored.set_state(state)
+    restored.searcher.restore_from_dir(str(tmp_path))
+    assert suggest_keys(restored, search_plan, 3, start=2) == straight[2:]
+    if kind == "random":  # independent draws: what trials score changes nothing
+        told = fresh()
+        suggest_keys(told, search_plan, 2)
+        told.on_trial_complete("t0", result={"objective": 50.0})
+        told.on_trial_complete("t1", error=True)
+        assert suggest_keys(told, search_plan, 3, start=2) == straight[2:]
+
+
+def test_no_configuration_is_suggested_twice_and_invalid_ones_are_skipped():
+    from ray.tune.search import Searcher
+
+    from sweeps.search_tune import searcher
+
+    search_plan = plan([*BASE, "--search", "random", "--space", "sigma=choice:0.01,0.05",
+                        "k=choice:20,50", "window=choice:40,60", "--num-samples", "20"]).search
+    s = searcher(search_plan)
+    s.set_search_properties("objective", "max", tune_space(search_plan))
+    configs = []
+    for i in range(10):
+        config = s.suggest(f"t{i}")
+        if config == Searcher.FINISHED:
+            break
+        configs.append((config["sigma"], config["k"], config["window"]))
+    # every distinct valid setting once; k=50 with window=40 is not a valid config
+    assert sorted(configs) == sorted((s, k, w) for s in ("0.01", "0.05") for k, w in (
+        ("20", "40"), ("20", "60"), ("50", "60")))
+    assert {why for _, why in s.rejected} >= {"suggested before",
+                                               "window must be >= k (k=50), got 40"}
+
+
+# -- the trainable: seeds in turn, each as it would train alone --------------------------------
+def test_a_configuration_trains_each_seed_exactly_as_alone_and_resumes(monkeypatch, tmp_path):
+    from preforl.trainer import Trainer
+    from sweeps import grouped
+    from tests.conftest import make_toy_dataset
+
+    dataset = make_toy_dataset()
+    monkeypatch.setattr(grouped, "load_dataset", lambda *args, **kwargs: dataset)
+    group = GroupSpec("metaworld", ("button-press",), "preforl", "quick", 3, ("sigma",),
+                      {"steps": 20, "eval_every": 10, "hidden": (16, 16), "batch_size": 8,
+                       "k": 20, "window": 40, "log_every": 5, "eval_episodes": 0})
+    specs = group.members({"sigma": 0.05})
+    run = grouped.GroupRun(specs)
+    run.advance()
+    assert run.step == 10
+    run.save(tmp_path)
+    run.advance()
+    assert run.done
+    config = specs[1].config(get_suite("metaworld"))
+    alone = Trainer.create(config, dataset)
+    alone.fit(until=10)
+    alone.fit(until=20)
+    for name, value in alone.policy.state_dict().items():
+        assert torch.equal(value, run.members[1].trainer.policy.state_dict()[name]), name
+    assert not torch.equal(run.members[0].trainer.policy.state_dict()["net.0.weight"],
+                           run.members[1].trainer.policy.state_dict()["net.0.weight"])
+    resumed = grouped.GroupRun(specs)
+    resumed.load(tmp_path)
+    assert resumed.step == 10
+    resumed.advance()
+    for member, again in zip(run.members, resumed.members, strict=True):
+        for name, value in member.trainer.policy.state_dict().items():
+            assert torch.equal(value, again.trainer.policy.state_dict()[name]), name
+
+
+# -- searches on local Ray --------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def local_ray(tmp_path_factory):
+    import ray
+
+    datasets = tmp_path_factory.mktemp("datasets")
+    saved = {k: os.environ.get(k) for k in ("MINARI_DATASETS_PATH", "PYTHONPATH")}
+    os.environ["MINARI_DATASETS_PATH"] = str(datasets)  # inherited by Ray's workers
+    os.environ["PYTHONPATH"] = f"{ROOT}{os.pathsep}{ROOT / 'tests'}"
+    ray.init(num_cpus=2, include_dashboard=False)
+    yield
+    ray.shutdown()
+    for key, value in saved.items():
+        if value is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = value
+
+
+def children(uri, experiment):
+    client = MlflowClient(uri)
+    exp = client.get_experiment_by_name(experiment)
+    runs = client.search_runs([exp.experiment_id])
+    parents = [r for r in runs if "sweep" in r.data.tags]
+    kids = [r for r in runs if "trial_key" in r.data.tags]
+    assert len(parents) == 1
+    assert all(r.data.tags["mlflow.parentRunId"] == parents[0].info.run_id for r in kids)
+    return client, parents[0], kids
+
+
+def by_config(kids):
+    groups = {}
+    for run in kids:
+        groups.setdefault(run.data.tags["config"], []).append(run)
+    return groups
+
+
+def test_random_search_logs_one_run_per_configuration_and_seed(local_ray, tmp_path, capsys):
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    assert main([*SEARCH, "--num-samples", "4", "--seeds", "2", "--storage",
+                 str(tmp_path / "ray"), "--tracking-uri", uri, "--experiment", "rnd"]) == 0
+    out = capsys.readouterr().out
+    client, parent, kids = children(uri, "rnd")
+    groups = by_config(kids)
+    assert len(groups) == 4 and all(len(runs) == 2 for runs in groups.values())
+    assert parent.data.params["search"] == "random" and parent.data.params["seeds"] == "2"
+    search_plan = plan([*SEARCH, "--num-samples", "4", "--seeds", "2"]).search
+    paper = search_plan.group.key(search_plan.first_point)
+    assert paper in groups  # the paper's setting was evaluated
+    assert f"| {paper} |" in out and "finished |" in out
+    for key, runs in groups.items():
+        assert sorted(r.info.run_name for r in runs) == [
+            key.replace("metaworld-", "metaworld-button-press-", 1) + f"-seed{s}" for s in (0, 1)]
+        for run in runs:
+            assert run.info.status == "FINISHED" and "stopped_at_step" not in run.data.tags
+            assert run.data.tags["ablation"] == "search" and run.data.tags["swept"] == "sigma,lam"
+            assert run.data.params["k"] == "20" and run.data.params["dataset_id"]
+            steps = [m.step for m in client.get_metric_history(run.info.run_id, "eval/score")]
+            assert steps == [10, 20]
+            assert [a.path for a in client.list_artifacts(run.info.run_id, "checkpoint")] == \
+                ["checkpoint/checkpoint.pt"]
+        assert len({r.data.params["sigma"] for r in runs}) == 1
+        assert {r.data.tags["seed"] for r in runs} == {"0", "1"}
+    report = (tmp_path / "reports" / "rnd" / "report.md").read_text()
+    assert "## Search rnd: random over sigma=loguniform:0.005:0.5 lam=uniform:0.25:1" in report
+    assert "4 configurations: 4 ran to the end, 0 stopped early" in report
+    assert (tmp_path / "reports" / "rnd" / "search_rnd.png").exists()
+
+
+def test_optuna_search_runs_and_logs_its_configurations(local_ray, tmp_path):
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    assert main([*SEARCH, "--search", "optuna", "--num-samples", "3", "--seeds", "2",
+                 "--max-concurrent", "2", "--storage", str(tmp_path / "ray"),
+                 "--tracking-uri", uri, "--experiment", "tpe"]) == 0
+    _, parent, kids = children(uri, "tpe")
+    groups = by_config(kids)
+    assert parent.data.params["search"] == "optuna"
+    assert len(groups) == 3 and all(len(runs) == 2 for runs in groups.values())
+    assert all(r.info.status == "FINISHED" for r in kids)
+
+
+def sigma_scored_trainable(trial):
+    """train_group, but a configuration's evaluation score is 100 - 200 sigma (no episodes):
+    a sigma of half the action range scores 0, the paper's 0.01 scores 98."""
+    from sweeps import grouped
+
+    def evaluator(suite, task, config, executor=None, jobs=1):
+        return lambda policy: {"score": 100.0 - 200.0 * config.sigma}
+
+    grouped.evaluator = evaluator
+    grouped.train_group(trial)
+
+
+def test_asha_stops_a_clearly_bad_configuration_and_says_so(local_ray, tmp_path, capsys):
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    assert main([*TINY, "--search", "random", "--space", "sigma=choice:0.01,0.5",
+                 "--num-samples", "2", "--max-concurrent", "1", "--seeds", "2",
+                 "--scheduler", "asha", "--grace-period", "10", "--reduction-factor", "2",
+                 "--storage", str(tmp_path / "ray"), "--tracking-uri", uri,
+                 "--experiment", "asha"], trainable=sigma_scored_trainable) == 0
+    out = capsys.readouterr().out
+    client, _, kids = children(uri, "asha")
+    groups = by_config(kids)
+    assert len(groups) == 2
+    good, bad = (next(runs for runs in groups.values() if runs[0].data.params["sigma"] == s)
+                 for s in ("0.01", "0.5"))
+    for run in bad:
+        assert run.info.status == "FINISHED"
+        assert run.data.tags["stopped_by"] == "asha" and run.data.tags["stopped_at_step"] == "10"
+        assert [m.step for m in client.get_metric_history(run.info.run_id, "eval/score")] == [10]
+    for run in good:
+        assert "stopped_at_step" not in run.data.tags
+        assert [m.step for m in client.get_metric_history(run.info.run_id, "eval/score")] == \
+            [10, 20]
+    assert "stopped at step 10" in out
+    report = (tmp_path / "reports" / "asha" / "report.md").read_text()
+    assert "2 configurations: 1 ran to the end, 1 stopped early by the scheduler (asha)" in report
+    assert "Stopped: 1 at step 10" in report
+    assert "left out: 2 stopped early by the scheduler" in report
+    assert report.count("sigma=0.5") == 0 or "| 1 |" in report  # the stopped one is not ranked
+    ranked = [line for line in report.splitlines() if line.startswith("| 1 |")]
+    assert len(ranked) == 1 and "sigma=0.01" in ranked[0]
+
+
+@pytest.mark.parametrize("stop", [signal.SIGKILL, signal.SIGINT])
+def test_a_killed_search_resumes_with_its_searcher_and_one_run_per_member(tmp_path, stop):
+    from sweeps.search_tune import searcher
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    env = {**os.environ, "MINARI_DATASETS_PATH": str(tmp_path / "datasets"),
+           "PYTHONPATH": str(ROOT)}
+    options = [*SEARCH, "--set", "steps=40", "--num-samples", "3", "--seeds", "2",
+               "--max-concurrent", "1", "--search-seed", "7"]
+    argv = [sys.executable, "sweeps/run.py", *options, "--num-cpus", "2", "--storage",
+            str(tmp_path / "ray"), "--tracking-uri", uri, "--experiment", "kill"]
+    driver = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 400
+    state = tmp_path / "ray" / "kill"
+    while time.time() < deadline and not list(state.glob("*/checkpoint_000001")):
+        time.sleep(1)
+    assert list(state.glob("*/checkpoint_000001")), "no trial reported in time"
+    if stop == signal.SIGINT:
+        driver.send_signal(signal.SIGINT)  # Ctrl-C: Tune saves its state and stops
+        driver.wait(timeout=120)
+    with contextlib.suppress(ProcessLookupError):  # the driver and its local Ray processes
+        os.killpg(driver.pid, signal.SIGKILL)
+    driver.wait()
+    resumed = subprocess.run([*argv, "--resume"], cwd=ROOT, env=env, capture_output=True,
+                             text=True, timeout=900)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "\n3 configurations in " in resumed.stdout  # Tune ran three trials, no more
+    # what a straight run samples: the same searcher, asked three times
+    search_plan = dataclasses.replace(plan(options).search, max_concurrent=None)
+    straight = searcher(search_plan)
+    straight.set_search_properties("objective", "max", tune_space(search_plan))
+    expected = suggest_keys(straight, search_plan, 3)
+    _, _, kids = children(uri, "kill")
+    groups = by_config(kids)
+    assert sorted(groups) == sorted(expected)
+    assert sorted(r.info.run_name for r in kids) == sorted(
+        k.replace("metaworld-", "metaworld-button-press-", 1) + f"-seed{s}"
+        for k in expected for s in (0, 1))
+    assert all(r.info.status == "FINISHED" for r in kids)
+    trial_dirs = [p.name for p in state.iterdir() if p.is_dir() and p.name.startswith("metaworld")]
+    assert sorted(trial_dirs) == sorted(expected)  # no configuration was evaluated twice
