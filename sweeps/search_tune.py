@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import pickle
 import shutil
 import sys
@@ -319,10 +320,16 @@ def build_tuner(args: argparse.Namespace, plan: SearchPlan, experiment: str, sto
     space = {"group": plan.group.as_dict(), "cpus": args.cpus_per_trial,
              "eval_workers": args.eval_workers,
              **{name: domain(dist) for name, dist in plan.space.items()}}
+    from ray.tune.logger import CSVLoggerCallback, JsonLoggerCallback
+
     sched = scheduler(plan)
-    callbacks: list[tune.Callback] = [callback]
+    # Tune's CSV and JSON loggers, not TensorBoard's (it warns on every report about the
+    # non-scalar ``members``), as sweeps/run.py does for grids
+    callbacks: list[tune.Callback] = [callback, CSVLoggerCallback(), JsonLoggerCallback()]
     if sched is not None:
         callbacks.append(SchedulerState(sched))
+    reporter = tune.CLIReporter(metric_columns={"step": "step", OBJECTIVE: OBJECTIVE},
+                                parameter_columns={n: n for n in plan.space})
     return tune.Tuner(
         runnable, param_space=space,
         tune_config=tune.TuneConfig(
@@ -331,6 +338,7 @@ def build_tuner(args: argparse.Namespace, plan: SearchPlan, experiment: str, sto
             trial_dirname_creator=_trial_name),
         run_config=tune.RunConfig(
             name=experiment, storage_path=str(storage), callbacks=callbacks,
+            progress_reporter=reporter,
             failure_config=tune.FailureConfig(max_failures=args.max_failures),
             checkpoint_config=tune.CheckpointConfig(num_to_keep=2)))
 
@@ -369,6 +377,8 @@ def tune_search(args: argparse.Namespace, plan: Any, storage: Path, report_dir: 
             "max_concurrent": search.max_concurrent or "cluster"},
         max_t=search.max_t, scheduler_name=search.scheduler)
     runnable = tune.with_resources(trainable or train_group, resources)
+    os.environ["RAY_AIR_NEW_OUTPUT"] = "0"  # the classic trial table, with chosen columns
+    os.environ["TUNE_DISABLE_AUTO_CALLBACK_LOGGERS"] = "1"  # the loggers are build_tuner's
     if args.resume:
         tuner = tune.Tuner.restore(str(storage / plan.experiment), runnable,
                                    resume_unfinished=True, resume_errored=True)
