@@ -197,6 +197,21 @@ def test_asha_rungs_are_saved_and_restored_by_the_scheduler_state_callback():
     assert asha()._brackets[0].on_result(newcomer, 10, 20.0) == TrialScheduler.CONTINUE
 
 
+def test_the_objective_pools_tasks_and_seeds_on_each_suites_scale():
+    from tracking.objective import group_score, group_score_ci, normalised
+
+    assert normalised("metaworld", "door-open", 40.0) == 40.0  # success % already
+    assert normalised("maze2d", "umaze", 2.22) == pytest.approx(100.0)  # the paper's goals
+    assert normalised("maze2d", "large", 0.315) == pytest.approx(50.0)
+    scores = {"umaze": [2.22, 1.11], "large": [0.63, 0.0]}  # 100, 50, 100, 0
+    assert group_score("maze2d", scores) == pytest.approx(62.5)
+    assert group_score("maze2d", scores, "iqm") == pytest.approx(75.0)  # middle two: 50, 100
+    point, low, high = group_score_ci("metaworld", {"a": [0.0, 100.0], "b": [50.0, 50.0]})
+    assert point == pytest.approx(50.0) and low < point < high
+    with pytest.raises(ValueError, match="unknown statistic"):
+        group_score("metaworld", {"a": [1.0]}, "median")
+
+
 # -- searchers: deterministic, distinct, restorable -------------------------------------------
 def tune_space(search_plan):
     from sweeps.search_tune import domain
@@ -427,7 +442,7 @@ def test_asha_stops_a_clearly_bad_configuration_and_says_so(local_ray, tmp_path,
     assert len(ranked) == 1 and "sigma=0.01" in ranked[0]
 
 
-@pytest.mark.parametrize("stop", [signal.SIGKILL, signal.SIGINT])
+@pytest.mark.parametrize("stop", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "SIGINT"])
 def test_a_killed_search_resumes_with_its_searcher_and_one_run_per_member(tmp_path, stop):
     from sweeps.search_tune import searcher
 
