@@ -9,6 +9,7 @@ from tracking.stats import (
     iqm,
     probability_of_improvement,
     probability_of_improvement_ci,
+    stratified_bootstrap,
     stratified_bootstrap_ci,
 )
 
@@ -145,3 +146,13 @@ def test_errors_on_bad_arguments():
         stratified_bootstrap_ci({"a": [1.0]}, reps=0)
     with pytest.raises(ValueError, match="confidence"):
         probability_of_improvement_ci({"a": [1.0]}, {"a": [1.0]}, confidence=1.0)
+
+
+def test_bootstrap_distribution_is_the_intervals_and_may_be_array_valued():
+    scores = {"a": [1.0, 5.0, 2.0, 8.0], "b": [3.0, 4.0, 10.0]}
+    boot = stratified_bootstrap(scores, iqm, reps=300, seed=5)
+    _, low, high = stratified_bootstrap_ci(scores, iqm, reps=300, seed=5)
+    assert boot.shape == (300,) and np.percentile(boot, [2.5, 97.5]).tolist() == [low, high]
+    both = stratified_bootstrap(scores, lambda cols: np.array([c.mean() for c in cols]), reps=50)
+    assert both.shape == (50, 2)  # one resample of each task's runs per row: means in range
+    assert np.all((1.0 <= both[:, 0]) & (both[:, 0] <= 8.0) & (3.0 <= both[:, 1]) & (both[:, 1] <= 10.0))

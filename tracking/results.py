@@ -31,6 +31,7 @@ class RunResult:
     swept: dict[str, str]  # the hyperparameters the sweep varied, with this run's values
     score: float  # eval/score at the last evaluated step
     curve: tuple[tuple[int, float], ...]  # (step, eval/score), steps increasing
+    profile: str = ""  # the trial's profile tag (paper | quick); "" when the run has none
 
     def setting(self, without: str | None = None) -> str:
         """The swept values as ``name=value, ...`` (minus ``without``): runs of one algorithm
@@ -87,7 +88,7 @@ def load_runs(client: MlflowClient, experiments: list[str]) -> LoadedRuns:
                 run_id=run.info.run_id, suite=tags["suite"], task=tags["task"],
                 algo=tags["algo"], ablation=tags["ablation"], seed=int(tags.get(schema.SEED, -1)),
                 params=dict(run.data.params), swept=_swept(tags, run.data.params),
-                score=curve[-1][1], curve=curve))
+                score=curve[-1][1], curve=curve, profile=tags.get(schema.PROFILE, "")))
     return loaded
 
 

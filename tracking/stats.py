@@ -21,7 +21,6 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
-from scipy.stats import trim_mean
 
 TaskScores = Mapping[str, Sequence[float] | np.ndarray]
 Scores = TaskScores | np.ndarray
@@ -54,7 +53,11 @@ def _per_task(scores: Scores | Sequence[np.ndarray], name: str = "scores") -> li
 
 def iqm(scores: Scores | Sequence[np.ndarray]) -> float:
     """Interquartile mean of all scores pooled over runs and tasks."""
-    return float(trim_mean(np.concatenate(_per_task(scores)), 0.25))
+    # scipy.stats.trim_mean(x, 0.25) by hand: the same values, without its per-call argument
+    # handling (some 0.4 ms), which a 2000-resample bootstrap pays on every resample
+    pooled = np.sort(np.concatenate(_per_task(scores)))
+    cut = pooled.size // 4
+    return float(pooled[cut:pooled.size - cut].mean())
 
 
 def _check(reps: int, confidence: float) -> None:
@@ -74,6 +77,22 @@ def _interval(boot: np.ndarray, confidence: float) -> tuple[float, float]:
     return float(low), float(high)
 
 
+def stratified_bootstrap(
+    scores: Scores | Sequence[np.ndarray],
+    statistic: Callable[[list[np.ndarray]], float | np.ndarray],
+    reps: int = 2000,
+    seed: Seed = 0,
+) -> np.ndarray:
+    """The statistic on ``reps`` stratified resamples (runs drawn with replacement within each
+    task), stacked: shape ``(reps,)``, or ``(reps, ...)`` for an array-valued statistic.
+
+    ``statistic`` receives a list of per-task 1-D score arrays (one resample)."""
+    _check(reps, 0.5)
+    columns = _per_task(scores)
+    rng = np.random.default_rng(seed)
+    return np.array([statistic(_resample(columns, rng)) for _ in range(reps)])
+
+
 def stratified_bootstrap_ci(
     scores: Scores | Sequence[np.ndarray],
     statistic: Statistic = iqm,
@@ -86,8 +105,7 @@ def stratified_bootstrap_ci(
     ``statistic`` receives a list of per-task 1-D score arrays (one resample)."""
     _check(reps, confidence)
     columns = _per_task(scores)
-    rng = np.random.default_rng(seed)
-    boot = np.array([statistic(_resample(columns, rng)) for _ in range(reps)])
+    boot = stratified_bootstrap(columns, statistic, reps, seed)
     return (float(statistic(columns)), *_interval(boot, confidence))
 
 
@@ -133,7 +151,7 @@ def compare(
     *,
     reps: int = 2000,
     confidence: float = 0.95,
-    seed: Seed = 0,
+    seed: int = 0,
 ) -> dict:
     """IQM with CI for each algorithm and P(PREFORL > baseline) with CI, on the common tasks.
 
