@@ -6,6 +6,7 @@ The MLflow adapter lives in ``tracking/`` (mlflow is imported only there).
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -42,7 +43,9 @@ class JsonlLogger:
     """Appends one JSON line per metrics call to ``path`` (``{"step": n, name: value, ...}``).
 
     ``resume_from`` drops lines logged after that step, so a resumed run continues the same
-    curve without duplicated points.
+    curve without duplicated points, and a last line cut short (the run was killed while
+    writing it) is dropped, not a crash of the run that resumes. The kept lines are rewritten
+    under a temporary name and renamed, so being killed then loses nothing.
     """
 
     def __init__(self, path: str | Path, resume_from: int | None = None) -> None:
@@ -50,9 +53,11 @@ class JsonlLogger:
         if resume_from is None:
             self.path.write_text("")
         elif self.path.exists():
-            kept = [line for line in self.path.read_text().splitlines()
+            kept = [line for line in self.path.read_text().split("\n")[:-1]  # whole lines
                     if line and json.loads(line)["step"] <= resume_from]
-            self.path.write_text("".join(line + "\n" for line in kept))
+            tmp = self.path.with_name(self.path.name + ".tmp")
+            tmp.write_text("".join(line + "\n" for line in kept))
+            os.replace(tmp, self.path)
         self._file = self.path.open("a")
 
     def log_params(self, params: dict[str, Any]) -> None:

@@ -12,7 +12,6 @@ the CPU. Why in turn rather than vectorised: docs/benchmarks.md ("Seeds of a sea
 
 from __future__ import annotations
 
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -31,6 +30,7 @@ from preforl.suites import get_suite
 from preforl.trainer import Trainer
 from sweeps.search import GroupSpec
 from sweeps.space import TrialSpec
+from sweeps.trainable import checkpoint_folder
 from tracking import schema
 from tracking.objective import group_score
 
@@ -175,8 +175,8 @@ def train_group(trial: dict[str, Any]) -> None:
             if digests:
                 members[key]["dataset_digest"] = digests[datasets[key]]
         digests = {}
-        with tempfile.TemporaryDirectory() as folder:
-            run.save(Path(folder))
+        with checkpoint_folder() as folder:
+            run.save(folder)
             tune.report({OBJECTIVE: run.objective(metrics, group.statistic), "step": run.step,
                          "members": members, **info},
                         checkpoint=tune.Checkpoint.from_directory(folder))

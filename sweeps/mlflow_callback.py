@@ -2,7 +2,14 @@
 
 Only the driver writes, so a sqlite store never sees concurrent writers and workers need no
 access to the tracking server. Runs are found again by tag after a driver restart
-(``--resume``), so each trial ends with exactly one child run.
+(``--resume``), so each trial ends with exactly one child run, and each metric with one point
+per step (``MlflowLogger.log_history``: a trial resumed after a killed driver reports again the
+steps since Tune last saved its state, which the run already holds).
+
+A resumed sweep ends with ``reconcile``: the driver's queue of writes lives in its memory, so a
+driver killed during an outage loses what it held, and Tune does not report again what it had
+recorded before the kill; every report is also in the trial's ``result.json`` in Ray's storage,
+which ``reconcile`` logs where the run lacks it.
 
 A tracking-server outage does not fail trials: every write goes through an ``Outbox`` that
 queues it while the server does not answer and sends it, in order, once the server is back.
@@ -12,10 +19,15 @@ a message (the trials' results are still in Ray's storage).
 
 from __future__ import annotations
 
+import contextlib
+import json
 import tempfile
 import time
+from collections.abc import Iterable
 from functools import partial
-from typing import TYPE_CHECKING, Any
+from pathlib import Path
+from types import SimpleNamespace
+from typing import TYPE_CHECKING, Any, cast
 
 from ray import tune
 
@@ -37,11 +49,14 @@ if TYPE_CHECKING:
 
 class MlflowSweepCallback(tune.Callback):
     def __init__(self, tracking_uri: str, experiment: str, sweep: str,
-                 sweep_params: dict[str, Any], outage_timeout: float = 600.0) -> None:
+                 sweep_params: dict[str, Any], outage_timeout: float = 600.0,
+                 description: str = "") -> None:
+        """``description``: the parent run's, shown on its page in the MLflow UI (markdown)."""
         self.tracking_uri = tracking_uri
         self.experiment = experiment
         self.sweep = sweep
         self.sweep_params = sweep_params
+        self.description = description
         self.outage_timeout = outage_timeout
         self._runs: dict[str, MlflowLogger] = {}
         self._parent: MlflowLogger | None = None
@@ -61,15 +76,18 @@ class MlflowSweepCallback(tune.Callback):
                 run_name=self.sweep, tags={schema.GIT_COMMIT: git_commit(), **{
                     k: v for k, v in self.sweep_params.items() if k in ("suite", "ablation")}})
             self._parent.log_params(self.sweep_params)
+            if self.description:  # also on a run found again: where the report goes now
+                self._parent.set_tags({schema.DESCRIPTION: self.description})
         return self._parent
 
-    def child(self, trial: tune.experiment.Trial) -> MlflowLogger:
+    def child(self, trial: tune.experiment.Trial, reopen: bool = True) -> MlflowLogger:
+        """The trial's run, found again (set back to RUNNING unless not ``reopen``) or made."""
         if trial.trial_id not in self._runs:
             spec = TrialSpec(**trial.config["spec"])
             parent = self.parent
             run = find_or_create_run(
                 parent.client, self._experiment_id, key_tag=schema.TRIAL_KEY, key=spec.key,
-                run_name=spec.key, parent_run_id=parent.run_id,
+                run_name=spec.key, parent_run_id=parent.run_id, reopen=reopen,
                 tags=schema.trial_tags(suite=spec.suite, task=spec.task, algo=spec.algo,
                                        ablation=spec.ablation, seed=spec.seed,
                                        profile=spec.profile, swept=spec.swept,
@@ -100,12 +118,45 @@ class MlflowSweepCallback(tune.Callback):
         self._outbox.put(lambda: self.parent.finish("FINISHED"))
         self._outbox.drain(self.outage_timeout)
 
+    def _open_child(self, trial: tune.experiment.Trial) -> None:
+        self.child(trial, reopen=False)
+
+    def reconcile(self, results: Iterable[Any]) -> None:
+        """Completes the MLflow record of a resumed sweep from Ray's storage: for each trial
+        (``ray.tune.Result``) every report of its ``result.json`` (points a run holds are
+        skipped: ``MlflowLogger.log_history``), and its end if its run does not show it yet
+        (FINISHED with its last checkpoint, or FAILED). Waits for an outage like the end of
+        the sweep."""
+        for result in results:
+            rows = stored_reports(Path(result.path) / "result.json")
+            if not rows or (result.config or rows[-1].get("config")) is None:
+                continue
+            trial = SimpleNamespace(
+                trial_id=rows[-1]["trial_id"], config=result.config or rows[-1]["config"],
+                checkpoint=result.checkpoint, last_result=result.metrics or rows[-1],
+                error_file=Path(result.path) / "error.txt")
+            # its status as it was (the namespace has the Trial attributes child() reads)
+            self._outbox.put(partial(self._open_child, cast(tune.experiment.Trial, trial)))
+            for row in rows:
+                self._outbox.put(partial(self._log_result, trial, row,
+                                         int(row.get("timestamp", 0) * 1000)))
+            self._outbox.put(partial(self._log_end, trial, result.error is not None))
+        self._outbox.put(lambda: self.parent.finish("FINISHED"))  # found again: RUNNING
+        self._outbox.drain(self.outage_timeout)
+
+    def _log_end(self, trial, failed: bool) -> None:
+        """The trial's end as Tune saw it, unless its run shows it already."""
+        run = self.child(trial)
+        status = run.client.get_run(run.run_id).info.status
+        if failed and status != "FAILED":
+            self._log_error(trial, _error_text(trial))
+        elif not failed and (status != "FINISHED" or not run.client.list_artifacts(
+                run.run_id, schema.ARTIFACT_CHECKPOINT)):
+            self._log_completion(trial, trial.checkpoint)
+
     def _log_result(self, trial, result: dict, timestamp: int) -> None:
         run = self.child(trial)
-        for point in result.get("history", []):
-            point = dict(point)
-            step = point.pop("step")
-            run.log_metrics(point, step, timestamp)
+        run.log_history(result.get("history", []), timestamp)
         if "dataset_digest" in result:
             run.log_params({schema.DATASET_ID: result["dataset_id"]})
             run.log_dataset(result["dataset_id"], result["dataset_digest"], result["dataset_id"])
@@ -122,6 +173,20 @@ class MlflowSweepCallback(tune.Callback):
         run = self.child(trial)
         run.set_tags({schema.ERROR: error})
         run.finish("FAILED")
+
+
+def stored_reports(path: Path) -> list[dict[str, Any]]:
+    """A trial's reports as Tune's JSON logger keeps them (one line each; a line being written
+    when the driver was killed is left out)."""
+    try:
+        text = path.read_text()
+    except OSError:
+        return []
+    rows = []
+    for line in text.split("\n")[:-1]:
+        with contextlib.suppress(json.JSONDecodeError):
+            rows.append(json.loads(line))
+    return rows
 
 
 def _error_text(trial) -> str:

@@ -16,7 +16,7 @@ import sys
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -43,6 +43,10 @@ from sweeps.space import (  # noqa: E402
 from tracking import schema  # noqa: E402
 from tracking.mlflow_logger import DEFAULT_TRACKING_URI, make_client  # noqa: E402
 from tracking.tables import mean_std  # noqa: E402
+from tracking.ui import ui_lines  # noqa: E402
+
+if TYPE_CHECKING:
+    from sweeps.mlflow_callback import MlflowSweepCallback
 
 
 def main(argv: list[str] | None = None, trainable: Any = None) -> int:
@@ -165,10 +169,13 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
         print(f"{heading} ({len(plan.trials)} trials{', resumed' if sweep_args.resume else ''})",
               flush=True)
         code = _tune(sweep_args, plan, storage, _folder(reports / sweep.experiment,
-                                                        "--report-dir"), tracking_uri, trainable)
+                                                        "--report-dir"), tracking_uri, trainable,
+                     campaign=(campaign.name, campaign.experiments, report_dir))
         if code == 0:
             state.mark_finished(sweep.experiment)
         status = max(status, code)
+    print("\n" + ui_lines(tracking_uri, campaign.experiments,
+                          heading=f"campaign {campaign.name}'s experiments"))
     _write_report(tracking_uri, campaign.experiments, report_dir)
     return status
 
@@ -203,7 +210,10 @@ def _dry_run(args: argparse.Namespace, plans: list[SweepPlan], campaign: str | N
 
 
 def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: Path,
-          tracking_uri: str, trainable: Any) -> int:
+          tracking_uri: str, trainable: Any,
+          campaign: tuple[str, list[str], Path] | None = None) -> int:
+    """Runs the sweep's trials on Tune, then prints its table, where its runs are and its
+    report. ``campaign``: the campaign it belongs to (name, experiments, report folder)."""
     if plan.search is not None:  # --search random|optuna: sweeps/search_tune.py
         from sweeps.search_tune import tune_search
 
@@ -213,7 +223,6 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
     from ray.tune.logger import CSVLoggerCallback, JsonLoggerCallback, TBXLoggerCallback
 
     from sweeps.executor import trial_resources
-    from sweeps.mlflow_callback import MlflowSweepCallback
     from sweeps.trainable import train_trial
 
     resources = trial_resources(args.cpus_per_trial, args.gpus_per_trial, args.eval_workers)
@@ -224,11 +233,8 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
         raise PreforlError(
             f"one trial needs {needed} but the cluster has {available}; lower "
             f"--cpus-per-trial/--eval-workers/--gpus-per-trial or add nodes")
-    suite, trials, experiment = plan.suite.name, plan.trials, plan.experiment
-    callback = MlflowSweepCallback(tracking_uri, experiment, experiment, {
-        "suite": suite, "ablation": args.ablation, "profile": args.profile,
-        "trials": len(trials), "algos": ",".join(sorted({t.algo for t in trials})),
-        "tasks": ",".join(sorted({t.task for t in trials})), "storage": str(storage)})
+    trials, experiment = plan.trials, plan.experiment
+    callback = sweep_callback(args, plan, storage, report_dir, tracking_uri, campaign)
     runnable = tune.with_resources(trainable or train_trial, resources)
     # The classic trial table, whose columns can be chosen (Tune's newer one shows the spec
     # dict's tail and the first four metrics); Tune's loggers but TensorBoard's unless asked
@@ -240,10 +246,11 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
         loggers.append(TBXLoggerCallback())
     reporter = tune.CLIReporter(metric_columns=TABLE_METRICS,
                                 parameter_columns=table_parameters(trials))
-    if args.resume:
+    resumed = args.resume and tune_state_saved(storage / experiment)
+    if resumed:
         tuner = tune.Tuner.restore(str(storage / experiment), runnable, resume_unfinished=True,
                                    resume_errored=True)
-    else:
+    else:  # a new sweep, or one whose driver was killed before Tune saved its state
         space = {"spec": tune.grid_search([t.as_dict() for t in trials]),
                  "cpus": args.cpus_per_trial, "eval_workers": args.eval_workers}
         tuner = tune.Tuner(
@@ -256,19 +263,32 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
                 progress_reporter=reporter,
                 failure_config=tune.FailureConfig(max_failures=args.max_failures),
                 checkpoint_config=tune.CheckpointConfig(num_to_keep=2)))
-    results = tuner.fit()
+    grid = tuner.fit()
+    results = [grid[i] for i in range(len(grid))]
+    if resumed:  # what a driver killed before lost, from Ray's storage
+        callback.reconcile(results)
     by_key = {t.key: t for t in trials}
-    rows = [(by_key.get(r.path.rstrip("/").rsplit("/", 1)[-1]) if r.config is None else
-             TrialSpec(**r.config["spec"]), r.metrics or {}, r.error) for r in results]
-    rows = [row for row in rows if row[0] is not None]
+    rows: list[tuple[TrialSpec, dict[str, Any], Any]] = []
+    for result in results:
+        spec = (by_key.get(result.path.rstrip("/").rsplit("/", 1)[-1]) if result.config is None
+                else TrialSpec(**result.config["spec"]))
+        if spec is not None:
+            rows.append((spec, result.metrics or {}, result.error))
     print(format_table(rows))
     failed = [(spec, error) for spec, _, error in rows if error is not None]
     for spec, error in failed:
         print(f"FAILED {spec.key}: {str(error).strip().splitlines()[-1]}", file=sys.stderr)
-    print(f"\nMLflow: experiment {experiment!r} at {tracking_uri}\n  mlflow ui "
-          f"--backend-store-uri {tracking_uri}\nRay results: {storage / experiment}")
+    print(f"\n{ui_lines(tracking_uri, [experiment])}\nRay results: {storage / experiment}")
     _write_report(tracking_uri, [experiment], report_dir)
     return 1 if failed else 0
+
+
+def tune_state_saved(folder: Path) -> bool:
+    """Whether Tune saved a sweep's state in ``folder`` (``experiment_state-*.json``, written at
+    its first step). A driver killed before that leaves ``tuner.pkl`` alone, which Tune cannot
+    restore (it keeps no search space there: the restored trials have no config), so
+    ``--resume`` starts such a sweep anew in the same folder; MLflow finds its runs again."""
+    return any(folder.glob("experiment_state-*.json"))
 
 
 def _write_report(tracking_uri: str, experiments: list[str], out: Path) -> None:
@@ -280,9 +300,59 @@ def _write_report(tracking_uri: str, experiments: list[str], out: Path) -> None:
     except PreforlError as error:
         print(f"report not built: {error}", file=sys.stderr)
         return
+    print(f"Report: {report.markdown} and {report.html}\n  rebuild: "
+          f"{rebuild_command(tracking_uri, experiments, out)}")
+
+
+def rebuild_command(tracking_uri: str, experiments: list[str], out: Path) -> str:
+    """The command that rebuilds these sweeps' report in ``out``."""
     names = " ".join(f"--experiment {name}" for name in experiments)
-    print(f"Report: {report.markdown} and {report.html}\n  rebuild: python -m tracking.report "
-          f"--tracking-uri {tracking_uri} {names} --out {out}")
+    return f"python -m tracking.report --tracking-uri {tracking_uri} {names} --out {out}"
+
+
+def sweep_callback(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: Path,
+                   tracking_uri: str, campaign: tuple[str, list[str], Path] | None = None
+                   ) -> MlflowSweepCallback:
+    """The callback that logs the sweep to MLflow: its parent run (the sweep's settings as
+    params, ``sweep_description`` as its description) and one child run per trial."""
+    from sweeps.mlflow_callback import MlflowSweepCallback
+
+    trials = plan.trials
+    return MlflowSweepCallback(tracking_uri, plan.experiment, plan.experiment, {
+        "suite": plan.suite.name, "ablation": args.ablation, "profile": args.profile,
+        "trials": len(trials), "algos": ",".join(sorted({t.algo for t in trials})),
+        "tasks": ",".join(sorted({t.task for t in trials})), "storage": str(storage)},
+        description=sweep_description(plan, args, report_dir, tracking_uri, campaign))
+
+
+def sweep_description(plan: SweepPlan, args: argparse.Namespace, report_dir: Path,
+                      tracking_uri: str, campaign: tuple[str, list[str], Path] | None = None
+                      ) -> str:
+    """The sweep's parent run's description (markdown, shown on its page in the MLflow UI):
+    what the sweep is, where its trials and its report are, and how to rebuild the report."""
+    trials = plan.trials
+    algos = ", ".join(sorted({t.algo for t in trials}))
+    tasks = ", ".join(sorted({t.task for t in trials}))
+    swept = ", ".join(sorted({name for t in trials for name in t.swept}))
+    count = f"{len(trials)} trial{'s' if len(trials) != 1 else ''}"
+    lines = [
+        f"Sweep `{plan.experiment}`: {count} of {algos} on {plan.suite.name} ({tasks}), profile "
+        f"`{args.profile}`, ablation `{args.ablation}`{f', sweeping {swept}' if swept else ''}. "
+        f"One child run per trial, named from suite, task, algo, swept values and seed; this "
+        f"run holds the sweep's settings as params.",
+        "",
+        f"Report (written when the sweep ends, also in this run's artifacts, "
+        f"`{schema.ARTIFACT_REPORT}/`): `{report_dir / 'report.html'}` and `report.md` beside "
+        f"it. Rebuild it with",
+        "",
+        f"    {rebuild_command(tracking_uri, [plan.experiment], report_dir)}",
+    ]
+    if campaign is not None:
+        name, experiments, campaign_dir = campaign
+        lines += ["", f"Part of campaign `{name}`, whose report over all its sweeps is "
+                      f"`{campaign_dir / 'report.html'}`; rebuild it with", "",
+                  f"    {rebuild_command(tracking_uri, experiments, campaign_dir)}"]
+    return "\n".join(lines)
 
 
 # The trial table's metric columns: result key -> header.

@@ -281,10 +281,7 @@ class SearchMlflowCallback(MlflowSweepCallback):
             if payload is None:
                 continue
             run = self.member(trial, spec)
-            for point in payload.get("history", []):
-                point = dict(point)
-                step = point.pop("step")
-                run.log_metrics(point, step, timestamp)
+            run.log_history(payload.get("history", []), timestamp)
             if "dataset_digest" in payload:
                 run.log_params({schema.DATASET_ID: payload["dataset_id"]})
                 run.log_dataset(payload["dataset_id"], payload["dataset_digest"],

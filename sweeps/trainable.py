@@ -9,8 +9,11 @@ callback logs each point with its own step).
 
 from __future__ import annotations
 
+import contextlib
+import shutil
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, cast
 
@@ -27,7 +30,7 @@ from preforl.trainer import CHECKPOINT_NAME, Trainer
 from sweeps.executor import RayExecutor
 from sweeps.space import TrialSpec
 
-__all__ = ["HistoryLogger", "train_trial"]
+__all__ = ["HistoryLogger", "checkpoint_folder", "train_trial"]
 
 
 class HistoryLogger(NullLogger):
@@ -42,6 +45,22 @@ class HistoryLogger(NullLogger):
     def drain(self) -> list[dict[str, Any]]:
         points, self.points = self.points, []
         return points
+
+
+@contextlib.contextmanager
+def checkpoint_folder() -> Iterator[Path]:
+    """An empty folder for a report's checkpoint until Ray has copied it into its storage.
+    There is one per trial in the node's temp folder, emptied first: a killed attempt cannot
+    remove its own, so what it left goes with the trial's next attempt on that node instead of
+    staying in the temp folder for good."""
+    trial_id = tune.get_context().get_trial_id()
+    folder = Path(tempfile.gettempdir()) / f"preforl-checkpoint-{trial_id}"
+    shutil.rmtree(folder, ignore_errors=True)
+    folder.mkdir(parents=True)
+    try:
+        yield folder
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def train_trial(trial: dict[str, Any]) -> None:
@@ -78,8 +97,8 @@ def train_trial(trial: dict[str, Any]) -> None:
         if evaluate:
             metrics.update(trainer.run_evaluation(evaluate))
             timing["eval_seconds"] = time.perf_counter() - started - timing["train_seconds"]
-        with tempfile.TemporaryDirectory() as folder:
-            trainer.save(Path(folder) / CHECKPOINT_NAME)
+        with checkpoint_folder() as folder:
+            trainer.save(folder / CHECKPOINT_NAME)
             tune.report({**metrics, **info, **timing, "step": trainer.step,
                          "history": cast(HistoryLogger, trainer.logger).drain()},
                         checkpoint=tune.Checkpoint.from_directory(folder))

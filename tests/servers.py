@@ -73,16 +73,20 @@ class MlflowServer:
         self.port = free_port()
         self.uri = f"http://127.0.0.1:{self.port}"
         self.artifacts = self.root / "artifacts"
+        self.log = self.root / "server.log"  # what the server prints, every start appended
         self.process: subprocess.Popen | None = None
 
     def start(self) -> MlflowServer:
         # No job runner: it starts eight consumer processes that these tests never use.
         env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1",
-             "--port", str(self.port), "--backend-store-uri", f"sqlite:///{self.root}/server.db",
-             "--artifacts-destination", str(self.artifacts), "--workers", "1"],
-            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        self.root.mkdir(parents=True, exist_ok=True)
+        with open(self.log, "a") as log:
+            self.process = subprocess.Popen(
+                [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1",
+                 "--port", str(self.port), "--backend-store-uri",
+                 f"sqlite:///{self.root}/server.db", "--artifacts-destination",
+                 str(self.artifacts), "--workers", "1"],
+                env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
         try:
             wait_until(self.healthy, "mlflow server start", process=self.process)
         except BaseException:

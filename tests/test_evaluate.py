@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 
 from preforl import env_pool, evaluate, inference
-from preforl.evaluate import EvalJob, PolicySnapshot, run_episodes
+from preforl.evaluate import EvalJob, LocalExecutor, PolicySnapshot, evaluate_policy, run_episodes
 from preforl.inference import PackedBf16Layer, PackedFp32Layer, RowMajorLayer, inference_layout
 from preforl.policy import MLPPolicy
 from tests.conftest import assert_matches_one_env_loop
@@ -102,6 +102,41 @@ def test_bf16_evaluation_runs_fp32_where_bf16_is_not_faster(case, monkeypatch):
 
 def pendulum():
     return gym.make("Pendulum-v1")
+
+
+class EndsBySeed(gym.Wrapper):
+    """Pendulum whose episode lasts 20 to 32 steps, by its reset seed: the envs of a job finish
+    at different steps, so its batch would shrink."""
+
+    def reset(self, *, seed=None, options=None):
+        self.left = 20 + (seed or 0) % 13
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.left -= 1
+        return obs, reward, terminated, truncated or self.left <= 0, info
+
+
+def pendulum_ending_by_seed():
+    return EndsBySeed(gym.make("Pendulum-v1"))
+
+
+@pytest.mark.parametrize("hidden", [(16, 16), (1024, 1024, 1024)])
+def test_evaluation_does_not_depend_on_how_its_episodes_are_split_into_jobs(hidden):
+    """--eval-workers N splits an evaluation into 1 + N jobs: every split plays the episodes
+    bit for bit alike (fp32), though its jobs' batches differ (a 1-seed job, envs finishing)."""
+    torch.manual_seed(0)
+    policy = MLPPolicy(3, 1, hidden, kind="fixed_var", action_low=-2 * torch.ones(1),
+                       action_high=2 * torch.ones(1))
+    seeds = list(range(1_000_000, 1_000_007))
+    played = {jobs: evaluate_policy(policy, pendulum_ending_by_seed, seeds, jobs=jobs,
+                                    num_envs=3, executor=LocalExecutor())
+              for jobs in (1, 2, 3, 7)}
+    assert [r.length for r in played[1]] == [20 + s % 13 for s in seeds]
+    for jobs, records in played.items():
+        assert records == played[1], f"{jobs} jobs"
+    env_pool.close_idle_envs()
 
 
 def test_bf16_vectorised_evaluation_matches_the_one_env_loop():

@@ -12,6 +12,7 @@ import pytest
 from matplotlib.image import imread
 
 from tracking.mlflow_logger import experiment_id, find_or_create_run, make_client
+from tracking.render import inline_html
 from tracking.report import build_report, main
 from tracking.results import load_runs
 
@@ -28,15 +29,15 @@ class Store:
                                          key=experiment, run_name=experiment, tags={})
 
     def add(self, suite, task, algo, seed, scores, *, ablation="none", status="FINISHED", swept="",
-            **params):
+            profile=None, **params):
         """``scores``: the eval/score at steps 10, 20, ... (the last one is the run's score)."""
         values = "-".join(f"{k}={v}" for k, v in params.items())
         key = f"{suite}-{task}-{algo}-{ablation}-{values}-seed{seed}"
+        tags = {"suite": suite, "task": task, "algo": algo, "ablation": ablation, "seed": seed,
+                "swept": swept, **({"profile": profile} if profile else {})}
         run = find_or_create_run(
             self.client, self.experiment_id, key_tag="trial_key", key=key, run_name=key,
-            parent_run_id=self.parent.run_id,
-            tags={"suite": suite, "task": task, "algo": algo, "ablation": ablation, "seed": seed,
-                  "swept": swept})
+            parent_run_id=self.parent.run_id, tags=tags)
         run.log_params({"seed": seed, **params})
         for i, score in enumerate(scores):
             run.log_metrics({"eval/score": score}, step=10 * (i + 1))
@@ -150,7 +151,9 @@ def test_comparisons_hand_computed(store, tmp_path):
 def test_figures_are_written_and_not_blank(store, tmp_path):
     report = build_report(store.uri, [store.experiment], tmp_path / "out", log_to_mlflow=False)
     names = sorted(path.name for _, path in report.figures)
-    assert names == ["figure3_adroit.png", "figure4_sigma.png"]  # metaworld has σ runs only
+    # metaworld has σ runs only; the claims bc-adroit and lambda each have a compared pair
+    assert names == ["claim_bc-adroit.png", "claim_lambda.png", "figure3_adroit.png",
+                     "figure4_sigma.png"]
     for _, path in report.figures:
         pixels = imread(path)
         assert pixels.shape[0] > 200 and pixels.shape[1] > 200
@@ -161,10 +164,22 @@ def test_html_is_one_file_with_inline_images(store, tmp_path):
     report = build_report(store.uri, [store.experiment], tmp_path / "out", log_to_mlflow=False)
     page = report.html.read_text()
     sources = re.findall(r'src="([^"]*)"', page)
-    assert len(sources) == len(report.figures) == 2
+    assert len(sources) == len(report.figures) == 4
     assert all(src.startswith("data:image/png;base64,") for src in sources)
     assert not re.search(r"<link|<script|url\(|https?://", page)
     assert page.count("<table>") == 3  # Tables 1 and 6 and the comparisons
+    assert page.count('<table class="claims">') == 1
+
+
+def test_html_shows_the_markdowns_inline_code_as_code(store, tmp_path):
+    report = build_report(store.uri, [store.experiment], tmp_path / "out", log_to_mlflow=False)
+    assert "each run's last `eval/score`." in report.markdown.read_text()
+    page = report.html.read_text()
+    assert "each run&#x27;s last <code>eval/score</code>." in page
+    text = re.sub(r"<style>.*?</style>|<img[^>]*>", "", page, flags=re.S)
+    assert "`" not in text  # no markdown backticks left in the page
+    # escaped inside and outside the code span; an unpaired backtick stays text
+    assert inline_html("a `<b>&` c ` d") == "a <code>&lt;b&gt;&amp;</code> c ` d"
 
 
 def test_report_is_logged_to_the_parent_run(store, tmp_path):
@@ -172,7 +187,8 @@ def test_report_is_logged_to_the_parent_run(store, tmp_path):
     logged = {a.path for a in store.client.list_artifacts(store.parent.run_id, "report")}
     assert {"report/report.md", "report/report.html", "report/table1_adroit.csv",
             "report/table6_adroit_lambda.csv", "report/comparisons.csv",
-            "report/figure3_adroit.png", "report/figure4_sigma.png"} <= logged
+            "report/figure3_adroit.png", "report/figure4_sigma.png", "report/claims.csv",
+            "report/claim_bc-adroit.png"} <= logged
 
 
 def test_resumed_step_keeps_its_latest_value(tmp_path):
@@ -218,7 +234,7 @@ def test_cli_combines_experiments(store, tmp_path, capsys):
     other.add("maze2d", "umaze", "bc", 0, [1.5])
     assert main(["--tracking-uri", store.uri, "--experiment", "sweep", "--experiment", "maze",
                  "--out", str(tmp_path / "both"), "--no-log"]) == 0
-    assert "(3 tables, 3 figures, 14 runs)" in capsys.readouterr().out
+    assert "(3 tables, 5 figures, 14 runs)" in capsys.readouterr().out
     assert not store.client.list_artifacts(store.parent.run_id)
 
 
@@ -255,8 +271,8 @@ def test_html_renders_in_headless_chromium(store, tmp_path, browser_page):
     browser_page.goto(report.html.as_uri(), wait_until="load")
     images = browser_page.evaluate(
         "Array.from(document.images).map(i => [i.complete, i.naturalWidth, i.naturalHeight])")
-    assert len(images) == 2 and all(ok and w > 200 and h > 200 for ok, w, h in images)
-    assert browser_page.locator("table").count() == 3
+    assert len(images) == 4 and all(ok and w > 200 and h > 200 for ok, w, h in images)
+    assert browser_page.locator("table").count() == 4  # Tables 1 and 6, comparisons, claims
     assert browser_page.locator("td b").count() >= 2  # bold cells render as bold
     shot = tmp_path / "screenshot.png"
     browser_page.screenshot(path=str(shot), full_page=True)

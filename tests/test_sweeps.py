@@ -124,6 +124,42 @@ def test_unreachable_ray_address(tmp_path):
     assert "cannot connect to the Ray cluster at '127.0.0.1:1'" in proc.stderr
 
 
+class FakeTrial:
+    """What the MLflow callback reads of a Tune trial."""
+
+    def __init__(self, spec):
+        self.trial_id, self.config = "t0", {"spec": spec.as_dict()}
+
+    def __str__(self):
+        return self.config["spec"]["key"]
+
+
+def test_a_replayed_report_adds_no_metric_points(tmp_path, caplog):
+    """After a killed driver, a resumed trial reports steps its run already holds again (Tune's
+    state is older than the MLflow record): one point per metric and step stays."""
+    from sweeps.mlflow_callback import MlflowSweepCallback
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    spec = expand_trials(get_suite("metaworld"), tasks=["button-press"], algos=["bc"], seeds=1,
+                         profile="quick", ablation="none", overrides={}, grids={})[0]
+    first = [{"step": 5, "train/loss": 0.5}, {"step": 10, "train/loss": 0.25, "eval/score": 1.0}]
+    MlflowSweepCallback(uri, "replay", "replay", {})._log_result(
+        FakeTrial(spec), {"history": first}, timestamp=1000)
+    resumed = MlflowSweepCallback(uri, "replay", "replay", {})  # a new driver, --resume
+    replay = [*first, {"step": 15, "train/loss": 0.125}]
+    resumed._log_result(FakeTrial(spec), {"history": replay}, timestamp=2000)
+    resumed._log_result(FakeTrial(spec), {"history": replay}, timestamp=3000)  # and once more
+    assert not caplog.records
+    resumed._log_result(FakeTrial(spec), {"history": [{"step": 15, "train/loss": 9.0}]}, 4000)
+    assert "train/loss = 9.0 at step 15 again, 0.125 the first time" in caplog.text
+    client, kids = children(uri, "replay")
+    history = {key: [(m.step, m.value) for m in client.get_metric_history(kids[0].info.run_id,
+                                                                          key)]
+               for key in ("train/loss", "eval/score")}
+    assert history == {"train/loss": [(5, 0.5), (10, 0.25), (15, 0.125)],
+                       "eval/score": [(10, 1.0)]}
+
+
 # -- real sweeps on local Ray -----------------------------------------------------------------
 @pytest.fixture(scope="module")
 def local_ray(tmp_path_factory):
@@ -246,6 +282,44 @@ def test_small_ablation_sweep_logs_every_trial(local_ray, tmp_path, capsys):
         assert run.inputs.dataset_inputs[0].dataset.digest
         artifacts = [a.path for a in client.list_artifacts(run.info.run_id, "checkpoint")]
         assert artifacts == ["checkpoint/checkpoint.pt"]
+
+
+def test_resume_of_a_sweep_killed_before_tune_saved_its_state(local_ray, tmp_path):
+    """A driver killed between Tune creating the sweep's folder (``tuner.pkl``) and its first
+    state save: Tune cannot restore that (its restored trials had no config: KeyError 'spec'),
+    so --resume starts the sweep anew there."""
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    state = tmp_path / "ray" / "early"
+    state.mkdir(parents=True)
+    (state / "tuner.pkl").write_bytes(b"what the killed driver left")
+    (state / ".validate_storage_marker").write_text("")
+    assert main([*LOCAL, "--algos", "bc", "--seeds", "1", "--storage", str(tmp_path / "ray"),
+                 "--tracking-uri", uri, "--experiment", "early", "--resume"]) == 0
+    _, kids = children(uri, "early")
+    assert [(r.info.run_name, r.info.status) for r in kids] == [
+        ("metaworld-button-press-bc-seed0", "FINISHED")]
+
+
+def test_a_resumed_sweep_logs_what_its_run_lacks_from_rays_storage(local_ray, tmp_path):
+    """A driver killed during a tracking outage loses the writes it had queued, and Tune does
+    not report again what it had recorded; the resumed sweep logs them from the trials'
+    result.json. Here the whole record is lost (a new store): --resume of the finished sweep
+    runs nothing and rebuilds it, points, params, checkpoint and end."""
+    argv = [*LOCAL, "--algos", "bc", "--seeds", "1", "--storage", str(tmp_path / "ray"),
+            "--experiment", "lost"]
+    first, again = (f"sqlite:///{tmp_path}/{name}.db" for name in ("first", "again"))
+    assert main([*argv, "--tracking-uri", first]) == 0
+    assert main([*argv, "--tracking-uri", again, "--resume"]) == 0
+    records = []
+    for uri in (first, again):
+        client, kids = children(uri, "lost")
+        (run,) = kids
+        records.append((run.info.status, run.data.params, {
+            key: [(m.step, m.value) for m in client.get_metric_history(run.info.run_id, key)]
+            for key in run.data.metrics},
+            [a.path for a in client.list_artifacts(run.info.run_id, "checkpoint")]))
+    assert records[0] == records[1] and records[1][0] == "FINISHED"
+    assert records[1][2]["eval/score"] and records[1][3] == ["checkpoint/checkpoint.pt"]
 
 
 def crash_once_trainable(trial):

@@ -1,5 +1,6 @@
 """The trainer on a toy problem: learning, the negatives, precision, and exact resume."""
 
+import json
 import math
 
 import numpy as np
@@ -161,3 +162,64 @@ def test_a_checkpoint_with_pickled_objects_is_refused(tmp_path, toy_dataset, ext
                                            r".*delete it to start the run from step 0"):
         trainer.load(tmp_path / "ckpt.pt")
     assert not marker.exists()
+
+
+class _Killed(BaseException):
+    """Stands for the SIGKILL that stops a process in the middle of a checkpoint write."""
+
+
+def _killed(*args, **kwargs):
+    raise _Killed
+
+
+@pytest.mark.parametrize("cut", ["while writing the tmp file", "before the rename"])
+def test_a_checkpoint_write_cut_short_leaves_the_previous_checkpoint(tmp_path, toy_dataset,
+                                                                     monkeypatch, cut):
+    import preforl.trainer as trainer_module
+
+    config = TrainConfig(steps=20, **SMALL)
+    trainer = Trainer.create(config, toy_dataset, device="cpu")
+    path = tmp_path / "checkpoint.pt"
+    trainer.fit(until=10)
+    trainer.save(path)
+    before = path.read_bytes()
+    trainer.fit()
+    if cut == "before the rename":
+        monkeypatch.setattr(trainer_module, "os", type("os", (), {"replace": _killed}))
+    else:
+        save = torch.save
+
+        def half_written(obj, file):
+            save(obj, file)
+            with open(file, "r+b") as f:
+                f.truncate(len(before) // 2)
+            raise _Killed
+
+        monkeypatch.setattr(torch, "save", half_written)
+    with pytest.raises(_Killed):
+        trainer.save(path)
+    monkeypatch.undo()
+    assert path.read_bytes() == before and (tmp_path / "checkpoint.pt.tmp").exists()
+    resumed = Trainer.create(config, toy_dataset, device="cpu")
+    resumed.load(path)  # the previous checkpoint, whole
+    assert resumed.step == 10
+    trainer.save(path)  # the next write goes through the leftover tmp file
+    resumed.load(path)
+    assert resumed.step == 20 and not (tmp_path / "checkpoint.pt.tmp").exists()
+
+
+def test_a_resumed_metrics_file_drops_a_line_cut_short(tmp_path):
+    from preforl.logger import JsonlLogger
+
+    path = tmp_path / "metrics.jsonl"
+    logger = JsonlLogger(path)
+    for step in (5, 10, 15):
+        logger.log_metrics({"train/loss": 1.0 / step}, step)
+    logger.close()
+    with open(path, "a") as file:  # killed in the middle of a line
+        file.write('{"step": 20, "train/lo')
+    resumed = JsonlLogger(path, resume_from=10)
+    resumed.log_metrics({"train/loss": 0.5}, 15)
+    resumed.close()
+    assert [json.loads(line)["step"] for line in path.read_text().splitlines()] == [5, 10, 15]
+    assert not path.with_name("metrics.jsonl.tmp").exists()

@@ -12,10 +12,13 @@ metrics ``train/*`` and ``eval/*`` with their gradient step.
 from __future__ import annotations
 
 import json
+import logging
+import math
 import subprocess
 import time
 import urllib.error
 import urllib.request
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -24,10 +27,12 @@ from mlflow.entities import Dataset, DatasetInput, Metric, Param, RunTag
 from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
 
 from preforl.errors import PreforlError
+from tracking import schema
 from tracking.store import open_sqlite_store, sqlite_database
 
 DEFAULT_TRACKING_URI = "sqlite:///runs/mlflow.db"
 _BATCH = 900  # MLflow accepts at most 1000 metrics per log_batch
+log = logging.getLogger(__name__)
 
 
 class TrackingError(PreforlError):
@@ -40,6 +45,7 @@ class MlflowLogger:
     def __init__(self, client: MlflowClient, run_id: str) -> None:
         self.client = client
         self.run_id = run_id
+        self._points: dict[tuple[str, int], float] | None = None  # (key, step) -> value held
 
     def log_params(self, params: dict[str, Any]) -> None:
         logged = self.client.get_run(self.run_id).data.params
@@ -54,6 +60,38 @@ class MlflowLogger:
         entries = [Metric(k, float(v), now, int(step)) for k, v in metrics.items()]
         for i in range(0, len(entries), _BATCH):
             self.client.log_batch(self.run_id, metrics=entries[i : i + _BATCH])
+
+    def log_history(self, points: Iterable[dict[str, Any]], timestamp: int) -> None:
+        """Logs ``points`` (``{"step": n, key: value, ...}`` each) with ``timestamp``, one point
+        per metric and step: a (key, step) the run already holds (read from MLflow the first
+        time, so also after a driver restart) is not logged again. A sweep's trial resumed from
+        a checkpoint older than its run's record (a killed driver: Tune saves its state every
+        few seconds, the driver logs every report) reports those steps again, and MLflow would
+        keep both points (it stores one per key, step, timestamp and value). A replayed step
+        whose value differs keeps its first value, with a warning: the run did not reproduce
+        itself."""
+        logged = self._logged_points()
+        for point in points:
+            values = dict(point)
+            step = int(values.pop("step"))
+            fresh = {}
+            for key, value in values.items():
+                if (key, step) not in logged:
+                    fresh[key] = float(value)
+                elif not _same_value(logged[(key, step)], float(value)):
+                    log.warning("run %s: %s = %r at step %d again, %r the first time; the first "
+                                "value stays (the run did not reproduce itself)", self.run_id,
+                                key, value, step, logged[(key, step)])
+            if fresh:
+                self.log_metrics(fresh, step, timestamp)
+                logged.update({(key, step): value for key, value in fresh.items()})
+
+    def _logged_points(self) -> dict[tuple[str, int], float]:
+        if self._points is None:
+            keys = self.client.get_run(self.run_id).data.metrics
+            self._points = {(key, metric.step): metric.value for key in keys
+                            for metric in self.client.get_metric_history(self.run_id, key)}
+        return self._points
 
     def log_artifact(self, path: str | Path, artifact_path: str | None = None) -> None:
         path = Path(path)
@@ -118,15 +156,20 @@ def make_client(tracking_uri: str, *, must_exist: bool = False) -> MlflowClient:
 def experiment_id(client: MlflowClient, name: str) -> str:
     """The experiment's id, created if needed. With a sqlite store its artifacts go next to
     the database (``<db folder>/mlartifacts/<name>``), not into ``./mlruns`` of whatever
-    folder the sweep was started from."""
+    folder the sweep was started from. It is tagged as a model-training experiment
+    (``schema.EXPERIMENT_KIND``), also when found again."""
+    kind = {schema.EXPERIMENT_KIND: schema.TRAINING_KIND}
     experiment = client.get_experiment_by_name(name)
     if experiment:
+        if experiment.tags.get(schema.EXPERIMENT_KIND) != schema.TRAINING_KIND:
+            client.set_experiment_tag(experiment.experiment_id, schema.EXPERIMENT_KIND,
+                                      schema.TRAINING_KIND)
         return experiment.experiment_id
     location = None
     database = sqlite_database(client.tracking_uri)  # the URI may carry ?timeout=
     if database is not None:
         location = (database.resolve().parent / "mlartifacts" / name).as_uri()
-    return client.create_experiment(name, artifact_location=location)
+    return client.create_experiment(name, artifact_location=location, tags=kind)
 
 
 def find_or_create_run(
@@ -138,15 +181,17 @@ def find_or_create_run(
     run_name: str,
     tags: dict[str, Any],
     parent_run_id: str | None = None,
+    reopen: bool = True,
 ) -> MlflowLogger:
     """The run tagged ``key_tag = key`` (under ``parent_run_id``), created if there is none;
-    a run found again is set back to RUNNING."""
+    a run found again is set back to RUNNING (``reopen``) or left as it is."""
     filters = [f"tags.{key_tag} = '{key}'"]
     if parent_run_id:
         filters.append(f"tags.`{MLFLOW_PARENT_RUN_ID}` = '{parent_run_id}'")
     found = client.search_runs([experiment], " and ".join(filters), max_results=1)
     if found:
-        client.update_run(found[0].info.run_id, status="RUNNING")
+        if reopen:
+            client.update_run(found[0].info.run_id, status="RUNNING")
         return MlflowLogger(client, found[0].info.run_id)
     all_tags = {key_tag: key, MLFLOW_RUN_NAME: run_name, **tags}
     if parent_run_id:
@@ -164,6 +209,10 @@ def git_commit() -> str:
                               check=True).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+def _same_value(a: float, b: float) -> bool:
+    return a == b or (math.isnan(a) and math.isnan(b))
 
 
 def _param_value(value: Any) -> str:

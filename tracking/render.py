@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import csv
 import html
+import re
 from pathlib import Path
 
 from tracking.comparisons import Comparison
@@ -121,6 +122,16 @@ def write_comparisons_csv(comparisons: list[Comparison], path: Path) -> Path:
     return path
 
 
+_CODE_SPAN = re.compile(r"`([^`\n]+)`")
+
+
+def inline_html(text: str) -> str:
+    """A line of the report's markdown as HTML: escaped, its `inline code` spans as <code>."""
+    parts = _CODE_SPAN.split(text)  # odd items: the code spans' contents
+    return "".join(f"<code>{html.escape(part)}</code>" if i % 2 else html.escape(part)
+                   for i, part in enumerate(parts))
+
+
 def inline_png(path: Path, alt: str) -> str:
     data = base64.b64encode(path.read_bytes()).decode("ascii")
     return f'<figure><img alt="{html.escape(alt)}" src="data:image/png;base64,{data}"></figure>'
@@ -134,4 +145,5 @@ thead th { background: #f2f2f2; } tbody th { text-align: left; }
 td.paper { color: #555; background: #fafafa; } td[data-missing] { color: #aaa; }
 figure { margin: 1em 0; } figure img { max-width: 100%; }
 .legend { color: #555; font-size: 13px; }
+code { font-family: ui-monospace, monospace; background: #f2f2f2; padding: 0 3px; }
 """

@@ -2,9 +2,11 @@
 
 Rebuilds the paper's tables (1-9) and figures (3, 4) from whatever finished runs the
 experiments hold, beside the published numbers, with IQM / bootstrap / probability-of-improvement
-comparisons. Writes ``DIR/report.md``, ``DIR/report.html`` (one file, figures inline), one CSV per
-table, ``comparisons.csv`` and the PNG figures, and logs them all as artifacts (``report/``) of
-the sweeps' parent runs.
+comparisons, and a verdict on each of the paper's claims (``tracking.claims``) with performance
+profiles and IQM-over-training curves per compared pair. Writes ``DIR/report.md``,
+``DIR/report.html`` (one file, figures inline), one CSV per table, ``comparisons.csv``,
+``claims.csv`` and the PNG figures, and logs them all as artifacts (``report/``) of the sweeps'
+parent runs.
 """
 
 from __future__ import annotations
@@ -12,12 +14,15 @@ from __future__ import annotations
 import argparse
 import html
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
 from preforl.errors import PreforlError
 from tracking import schema
+from tracking.claim_figures import claim_figures
+from tracking.claims import ClaimRow, build_claims
+from tracking.claims_render import CLAIMS_STYLE, claims_html, claims_markdown, write_claims_csv
 from tracking.comparisons import Comparison, build_comparisons
 from tracking.figures import sigma_effect, training_curves
 from tracking.mlflow_logger import DEFAULT_TRACKING_URI, MlflowLogger, TrackingError, make_client
@@ -26,6 +31,7 @@ from tracking.render import (
     STYLE,
     comparisons_html,
     comparisons_markdown,
+    inline_html,
     inline_png,
     table_html,
     table_markdown,
@@ -44,6 +50,7 @@ class Report:
     comparisons: list[Comparison]
     figures: list[tuple[str, Path]]  # (caption, png)
     runs: LoadedRuns
+    claims: list[ClaimRow] = field(default_factory=list)
 
     @property
     def markdown(self) -> Path:
@@ -79,6 +86,10 @@ def build_report(tracking_uri: str, experiments: list[str], out: str | Path, *,
     path = sigma_effect(runs.results, out / "figure4_sigma.png")
     if path:
         report.figures.append(("Figure 4: effect of σ", path))
+    claims = build_claims(runs.results)
+    report.claims = claims.rows
+    report.figures += claim_figures(claims.contrasts, out)
+    write_claims_csv(report.claims, out / "claims.csv")
     for table in report.tables:
         write_table_csv(table, out / f"{table.spec.name}.csv")
     if report.comparisons:
@@ -108,7 +119,9 @@ def _summary(report: Report, tracking_uri: str) -> list[str]:
 
 
 def _markdown(report: Report, title: str, tracking_uri: str) -> str:
-    parts = [f"# {title}", "", *_summary(report, tracking_uri), "", f"Cells: {LEGEND}.", ""]
+    parts = [f"# {title}", "", *_summary(report, tracking_uri), "", f"Cells: {LEGEND}.", "",
+             "## Claims: the paper's claims and our verdicts", "",
+             claims_markdown(report.claims), "", "CSV: `claims.csv`.", ""]
     for table in report.tables:
         parts += [f"## Table {table.spec.number}: {table.spec.title}", "",
                   f"{table.runs} runs; CSV: `{table.spec.name}.csv`. {table.spec.note}".rstrip(), "",
@@ -123,20 +136,21 @@ def _markdown(report: Report, title: str, tracking_uri: str) -> str:
 
 def _html(report: Report, title: str, tracking_uri: str) -> str:
     body = [f"<h1>{html.escape(title)}</h1>",
-            *(f"<p>{html.escape(line)}</p>" for line in _summary(report, tracking_uri)),
-            f'<p class="legend">Cells: {html.escape(LEGEND)}.</p>']
+            *(f"<p>{inline_html(line)}</p>" for line in _summary(report, tracking_uri)),
+            f'<p class="legend">Cells: {html.escape(LEGEND)}.</p>',
+            "<h2>Claims: the paper's claims and our verdicts</h2>", claims_html(report.claims)]
     for table in report.tables:
         body += [f"<h2>Table {table.spec.number}: {html.escape(table.spec.title)}</h2>",
-                 f'<p class="legend">{table.runs} runs. {html.escape(table.spec.note)}</p>',
+                 f'<p class="legend">{table.runs} runs. {inline_html(table.spec.note)}</p>',
                  table_html(table)]
     if report.comparisons:
         body += ["<h2>PREFORL against the baselines</h2>",
-                 f'<p class="legend">{html.escape(_COMPARISON_NOTE)}</p>',
+                 f'<p class="legend">{inline_html(_COMPARISON_NOTE)}</p>',
                  comparisons_html(report.comparisons)]
     for caption, path in report.figures:
         body += [f"<h2>{html.escape(caption)}</h2>", inline_png(path, caption)]
     return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
-            f"<title>{html.escape(title)}</title><style>{STYLE}</style></head>"
+            f"<title>{html.escape(title)}</title><style>{STYLE}{CLAIMS_STYLE}</style></head>"
             f"<body>{''.join(body)}</body></html>\n")
 
 

@@ -35,6 +35,13 @@ SCORE = "eval/score"
 ARTIFACT_CONFIG = "config.json"  # the trial's resolved config
 ARTIFACT_CHECKPOINT = "checkpoint"  # the trial's final checkpoint folder
 ARTIFACT_REPORT = "report"  # the report, on the sweeps' parent runs
+# MLflow's own names (the UI reads them; spelled out so that importing the schema loads no
+# mlflow): a run's description, shown on its page (mlflow.utils.mlflow_tags.MLFLOW_RUN_NOTE),
+# written on the sweeps' parent runs; and the experiment kind, which every sweep's experiment
+# is tagged with: model training, not GenAI.
+DESCRIPTION = "mlflow.note.content"
+EXPERIMENT_KIND = "mlflow.experimentKind"
+TRAINING_KIND = "custom_model_development"
 
 
 def trial_tags(*, suite: str, task: str, algo: str, ablation: str, seed: int, profile: str,
