@@ -442,7 +442,8 @@ def test_asha_stops_a_clearly_bad_configuration_and_says_so(local_ray, tmp_path,
     assert len(ranked) == 1 and "sigma=0.01" in ranked[0]
 
 
-@pytest.mark.parametrize("stop", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "SIGINT"])
+@pytest.mark.parametrize("stop", [  # Ctrl-C's path is the longer one: slow (pytest -m slow)
+    signal.SIGKILL, pytest.param(signal.SIGINT, marks=pytest.mark.slow)], ids=["SIGKILL", "SIGINT"])
 def test_a_killed_search_resumes_with_its_searcher_and_one_run_per_member(tmp_path, stop):
     from sweeps.search_tune import searcher
 
