@@ -41,7 +41,7 @@ from typing import Any
 from preforl.config import TrainConfig, at_least, field_names, parse_assignments, parse_value
 from preforl.errors import ConfigError
 from preforl.suites import Suite
-from sweeps.space import TrialSpec
+from sweeps.space import TrialSpec, show_value
 from tracking.objective import STATISTICS
 
 __all__ = ["KINDS", "SCHEDULERS", "SEARCHES", "SEARCH_ABLATION", "Dist", "GroupSpec",
@@ -181,14 +181,6 @@ def _coerce(name: str, value: Any) -> Any:
     return value
 
 
-def _short(value: Any) -> str:
-    if isinstance(value, tuple):
-        return "x".join(str(v) for v in value)
-    if isinstance(value, float):
-        return "inf" if value == math.inf else f"{value:.3g}"
-    return str(value)
-
-
 @dataclass(frozen=True)
 class GroupSpec:
     """What every configuration of a search shares: the runs it is judged on (tasks x seeds)
@@ -223,7 +215,7 @@ class GroupSpec:
 
     def _shown(self, params: dict[str, Any]) -> str:
         typed = self.typed(params)
-        return "-".join(f"{name}={_short(typed[name])}" for name in self.searched)
+        return "-".join(f"{name}={show_value(typed[name], '.3g')}" for name in self.searched)
 
     def key(self, params: dict[str, Any]) -> str:
         """The configuration's name: its Tune trial and the MLflow ``config`` tag."""
@@ -393,7 +385,8 @@ def plan_search(args: argparse.Namespace, suite: Suite, tasks: list[str], algos:
     group = GroupSpec(suite.name, tuple(tasks), algo, args.profile, seeds, tuple(space), fixed,
                       args.objective)
     paper = {name: dist.point(getattr(base, name)) for name, dist in space.items()}
-    outside = [f"{name}={_short(getattr(base, name))}" for name, v in paper.items() if v is None]
+    outside = [f"{name}={show_value(getattr(base, name), '.3g')}" for name, v in paper.items()
+               if v is None]
     note = (f"the paper's setting ({', '.join(outside)}) is outside the space, so it is not "
             f"evaluated first" if outside else "")
     return SearchPlan(

@@ -18,7 +18,7 @@ from preforl.errors import ConfigError
 from preforl.suites import Suite
 
 __all__ = ["ABLATIONS", "DEFAULT_SEEDS", "GRIDS", "QUICK_TASKS", "TrialSpec", "ablation_grid",
-           "expand_trials", "parse_grids"]
+           "expand_trials", "parse_grids", "show_value"]
 
 ABLATIONS = ("none", "sigma", "lambda", "k", "ratio")
 _SIGMA_METAWORLD = (0.005, 0.01, 0.02, 0.03, 0.05, 0.08)  # Figure 4 left: 0.5% ... 8%
@@ -111,7 +111,7 @@ def expand_trials(
     ):
         swept = dict(zip(names, combo, strict=True))
         values = {**fixed, **swept, "algo": algo, "seed": seed}
-        shown = "-".join(f"{n}={_show(swept[n])}" for n in varying)
+        shown = "-".join(f"{n}={show_value(swept[n])}" for n in varying)
         key = "-".join(part for part in (suite.name, task, algo, shown, f"seed{seed}") if part)
         spec = TrialSpec(key, suite.name, task, algo, seed, profile, ablation,
                          {n: swept[n] for n in varying}, values)
@@ -120,9 +120,11 @@ def expand_trials(
     return trials
 
 
-def _show(value: Any) -> str:
+def show_value(value: Any, float_format: str = "g") -> str:
+    """A hyperparameter's value as trial names show it: hidden sizes as 256x256, inf as inf,
+    other floats in ``float_format``."""
     if isinstance(value, tuple):
         return "x".join(str(v) for v in value)
     if isinstance(value, float):
-        return "inf" if value == math.inf else f"{value:g}"
+        return "inf" if value == math.inf else format(value, float_format)
     return str(value)
