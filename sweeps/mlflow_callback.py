@@ -43,6 +43,8 @@ from tracking.mlflow_logger import (
 )
 from tracking.outbox import Outbox
 
+__all__ = ["MlflowSweepCallback"]
+
 if TYPE_CHECKING:
     from ray.tune.stopper import Stopper
 

@@ -45,6 +45,10 @@ from tracking.mlflow_logger import DEFAULT_TRACKING_URI, make_client  # noqa: E4
 from tracking.tables import mean_std  # noqa: E402
 from tracking.ui import ui_lines  # noqa: E402
 
+__all__ = ["SweepPlan", "TABLE_METRICS", "format_table", "main", "parser", "plan_sweep",
+           "rebuild_command", "run_campaign", "run_sweep", "sweep_callback", "sweep_description",
+           "table_parameters", "tune_state_saved"]
+
 if TYPE_CHECKING:
     from sweeps.mlflow_callback import MlflowSweepCallback
 

@@ -30,6 +30,9 @@ from preforl.errors import PreforlError
 from tracking import schema
 from tracking.store import open_sqlite_store, sqlite_database
 
+__all__ = ["DEFAULT_TRACKING_URI", "MlflowLogger", "TRACKING_SCHEMES", "TrackingError",
+           "WEB_SCHEMES", "experiment_id", "find_or_create_run", "git_commit", "make_client"]
+
 DEFAULT_TRACKING_URI = "sqlite:///runs/mlflow.db"
 _BATCH = 900  # MLflow accepts at most 1000 metrics per log_batch
 log = logging.getLogger(__name__)

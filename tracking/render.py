@@ -11,6 +11,10 @@ from pathlib import Path
 from tracking.comparisons import Comparison
 from tracking.tables import Cell, Column, Table
 
+__all__ = ["LEGEND", "STYLE", "cell_text", "comparison_rows", "comparisons_html",
+           "comparisons_markdown", "header", "inline_html", "inline_png", "table_html",
+           "table_markdown", "write_comparisons_csv", "write_table_csv"]
+
 MISSING = "—"
 LEGEND = ("mean ± std over seeds (ddof 0), seeds in parentheses; — = no finished run; bold = "
           "best of ours and, separately, best of the paper's in each row; (paper) = the "

@@ -42,6 +42,8 @@ from tracking.results import LoadedRuns, load_runs
 from tracking.search_report import add_search_sections
 from tracking.tables import TABLES, Table, build_tables
 
+__all__ = ["Report", "build_report", "main", "parser"]
+
 
 @dataclass
 class Report:

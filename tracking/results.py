@@ -18,6 +18,8 @@ from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID
 from tracking import schema
 from tracking.mlflow_logger import TrackingError
 
+__all__ = ["LoadedRuns", "RunResult", "load_runs"]
+
 
 @dataclass(frozen=True)
 class RunResult:

@@ -22,6 +22,10 @@ from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
+__all__ = ["Scores", "Seed", "Statistic", "TaskScores", "compare", "iqm",
+           "probability_of_improvement", "probability_of_improvement_ci", "stratified_bootstrap",
+           "stratified_bootstrap_ci"]
+
 TaskScores = Mapping[str, Sequence[float] | np.ndarray]
 Scores = TaskScores | np.ndarray
 Statistic = Callable[[list[np.ndarray]], float]

@@ -18,6 +18,8 @@ import filelock
 from mlflow import MlflowClient
 from sqlalchemy.engine import make_url
 
+__all__ = ["BUSY_TIMEOUT_S", "open_sqlite_store", "sqlite_database"]
+
 BUSY_TIMEOUT_S = 60  # a connection waits this long for another process's write to end
 LOCK_TIMEOUT_S = 600  # creating and migrating a store takes seconds; this means a hung process
 
