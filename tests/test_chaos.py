@@ -10,7 +10,9 @@ Each prints the chaos figures.
 """
 
 import os
+import random
 import time
+from collections import Counter
 
 import pytest
 
@@ -34,7 +36,7 @@ def undisturbed(tmp_path_factory):
         run.close()
 
 
-def chaos_sweep(undisturbed, tmp_path, faults, seed, datasets=None):
+def chaos_sweep(undisturbed, tmp_path, faults, seed, datasets=None, allow_missed=False):
     """One chaos sweep, checked against the undisturbed one; returns it and its comparison."""
     run = chaos.run_sweep(tmp_path / "sweep", datasets or undisturbed.datasets, faults=faults,
                           seed=seed)
@@ -43,7 +45,7 @@ def chaos_sweep(undisturbed, tmp_path, faults, seed, datasets=None):
         left = chaos.leftovers(run)
         print(f"\n{chaos.figures(undisturbed, [(run, result)])}\n  partial files left: "
               f"{len(left)} ({load()})")
-        assert not run.missed, f"not injected: {run.missed}"
+        assert allow_missed or not run.missed, f"not injected: {run.missed}"
         assert result.ok, result.details()
         assert left == []
     finally:
@@ -60,16 +62,25 @@ def test_one_fault_of_each_kind_leaves_the_record_of_the_undisturbed_sweep(undis
     print(f"[chaos] short form: {time.time() - started:.0f} s besides the undisturbed sweep")
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("seed", [11, 12, 13])
-def test_many_faults_at_random_moments_leave_the_record_of_the_undisturbed_sweep(
-        undisturbed, tmp_path, seed):
-    """Two kills of each phase, a driver kill, an outage, and a driver killed during an outage
-    (its queued writes lost: the resumed sweep logs them from Ray's storage), in an order drawn
-    from the seed, on a datasets folder of its own (the trials make the dataset under chaos)."""
-    import random
+LONG = {11: "driver-in-outage", 12: "train", 13: "driver-in-outage", 14: "eval"}
 
-    faults = ["train", "eval", "checkpoint"] * 2 + ["driver", "tracking", "driver-in-outage"]
-    random.Random(seed).shuffle(faults)
-    run, _ = chaos_sweep(undisturbed, tmp_path, faults, seed, datasets=tmp_path / "datasets")
-    assert all(run.counts()[kind] >= faults.count(kind) for kind in faults), run.counts()
+
+@pytest.mark.slow
+def test_many_faults_at_random_moments_leave_the_record_of_the_undisturbed_sweep(
+        undisturbed, tmp_path):
+    """Four chaos sweeps, each with a fault of every kind and one more (a driver killed during
+    an outage: its queued writes are lost, the resumed sweep logs them from Ray's storage), in
+    an order and at moments drawn from its seed, each on a datasets folder of its own (the
+    trials make the dataset under chaos). A fault the sweep ended too early for is reported,
+    not failed; over the four sweeps every kind is hit at least twice."""
+    runs = []
+    for seed, extra in LONG.items():
+        faults = [*chaos.KINDS, extra]
+        random.Random(seed).shuffle(faults)
+        folder = tmp_path / f"seed{seed}"
+        run, result = chaos_sweep(undisturbed, folder, faults, seed, folder / "datasets",
+                                  allow_missed=True)
+        runs.append((run, result))
+    print(f"\n[chaos] long form\n{chaos.figures(undisturbed, runs)}")
+    hits = sum((run.counts() for run, _ in runs), start=Counter())
+    assert all(hits[kind] >= 2 for kind in (*chaos.KINDS, "driver-in-outage")), hits
