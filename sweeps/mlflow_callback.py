@@ -43,7 +43,7 @@ from tracking.mlflow_logger import (
 )
 from tracking.outbox import Outbox
 
-__all__ = ["MlflowSweepCallback"]
+__all__ = ["MlflowSweepCallback", "error_text"]
 
 if TYPE_CHECKING:
     from ray.tune.stopper import Stopper
@@ -111,7 +111,7 @@ class MlflowSweepCallback(tune.Callback):
         self._outbox.put(partial(self._log_completion, trial, trial.checkpoint))
 
     def on_trial_error(self, iteration: int, trials: list, trial, **info) -> None:
-        self._outbox.put(partial(self._log_error, trial, _error_text(trial)))
+        self._outbox.put(partial(self._log_error, trial, error_text(trial)))
 
     def on_step_end(self, iteration: int, trials: list, **info: Any) -> None:
         self._outbox.flush()  # retries writes queued during an outage
@@ -151,7 +151,7 @@ class MlflowSweepCallback(tune.Callback):
         run = self.child(trial)
         status = run.client.get_run(run.run_id).info.status
         if failed and status != "FAILED":
-            self._log_error(trial, _error_text(trial))
+            self._log_error(trial, error_text(trial))
         elif not failed and (status != "FINISHED" or not run.client.list_artifacts(
                 run.run_id, schema.ARTIFACT_CHECKPOINT)):
             self._log_completion(trial, trial.checkpoint)
@@ -191,7 +191,8 @@ def stored_reports(path: Path) -> list[dict[str, Any]]:
     return rows
 
 
-def _error_text(trial) -> str:
+def error_text(trial) -> str:
+    """The tail of a failed trial's error file: its MLflow run's ``schema.ERROR`` tag."""
     error = getattr(trial, "error_file", None)
     if error:
         try:

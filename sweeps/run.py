@@ -9,14 +9,12 @@ checked before Ray starts a trial.
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import socket
 import sys
-from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NoReturn
+from typing import Any, NoReturn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -26,6 +24,13 @@ from preforl.config import at_least, parse_assignments  # noqa: E402
 from preforl.data.minari_store import datasets_root  # noqa: E402
 from preforl.errors import ConfigError, DatasetError, PreforlError  # noqa: E402
 from preforl.suites import Suite, get_suite  # noqa: E402
+from sweeps.describe import (  # noqa: E402
+    TABLE_METRICS,
+    format_table,
+    sweep_callback,
+    table_parameters,
+    write_report,
+)
 from sweeps.search import (  # noqa: E402
     add_search_arguments,
     check_grid_arguments,
@@ -40,17 +45,11 @@ from sweeps.space import (  # noqa: E402
     expand_trials,
     parse_grids,
 )
-from tracking import schema  # noqa: E402
 from tracking.mlflow_logger import DEFAULT_TRACKING_URI, make_client  # noqa: E402
-from tracking.tables import mean_std  # noqa: E402
 from tracking.ui import ui_lines  # noqa: E402
 
-__all__ = ["SweepPlan", "TABLE_METRICS", "format_table", "main", "parser", "plan_sweep",
-           "rebuild_command", "run_campaign", "run_sweep", "sweep_callback", "sweep_description",
-           "table_parameters", "tune_state_saved"]
-
-if TYPE_CHECKING:
-    from sweeps.mlflow_callback import MlflowSweepCallback
+__all__ = ["SweepPlan", "main", "parser", "plan_sweep", "run_campaign", "run_sweep",
+           "tune_state_saved"]
 
 
 def main(argv: list[str] | None = None, trainable: Any = None) -> int:
@@ -180,7 +179,7 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
         status = max(status, code)
     print("\n" + ui_lines(tracking_uri, campaign.experiments,
                           heading=f"campaign {campaign.name}'s experiments"))
-    _write_report(tracking_uri, campaign.experiments, report_dir)
+    write_report(tracking_uri, campaign.experiments, report_dir)
     return status
 
 
@@ -283,7 +282,7 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
     for spec, error in failed:
         print(f"FAILED {spec.key}: {str(error).strip().splitlines()[-1]}", file=sys.stderr)
     print(f"\n{ui_lines(tracking_uri, [experiment])}\nRay results: {storage / experiment}")
-    _write_report(tracking_uri, [experiment], report_dir)
+    write_report(tracking_uri, [experiment], report_dir)
     return 1 if failed else 0
 
 
@@ -293,99 +292,6 @@ def tune_state_saved(folder: Path) -> bool:
     restore (it keeps no search space there: the restored trials have no config), so
     ``--resume`` starts such a sweep anew in the same folder; MLflow finds its runs again."""
     return any(folder.glob("experiment_state-*.json"))
-
-
-def _write_report(tracking_uri: str, experiments: list[str], out: Path) -> None:
-    """The paper's tables and figures for these sweeps (also logged to their parent runs)."""
-    from tracking.report import build_report
-
-    try:
-        report = build_report(tracking_uri, experiments, out)
-    except PreforlError as error:
-        print(f"report not built: {error}", file=sys.stderr)
-        return
-    print(f"Report: {report.markdown} and {report.html}\n  rebuild: "
-          f"{rebuild_command(tracking_uri, experiments, out)}")
-
-
-def rebuild_command(tracking_uri: str, experiments: list[str], out: Path) -> str:
-    """The command that rebuilds these sweeps' report in ``out``."""
-    names = " ".join(f"--experiment {name}" for name in experiments)
-    return f"python -m tracking.report --tracking-uri {tracking_uri} {names} --out {out}"
-
-
-def sweep_callback(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: Path,
-                   tracking_uri: str, campaign: tuple[str, list[str], Path] | None = None
-                   ) -> MlflowSweepCallback:
-    """The callback that logs the sweep to MLflow: its parent run (the sweep's settings as
-    params, ``sweep_description`` as its description) and one child run per trial."""
-    from sweeps.mlflow_callback import MlflowSweepCallback
-
-    trials = plan.trials
-    return MlflowSweepCallback(tracking_uri, plan.experiment, plan.experiment, {
-        "suite": plan.suite.name, "ablation": args.ablation, "profile": args.profile,
-        "trials": len(trials), "algos": ",".join(sorted({t.algo for t in trials})),
-        "tasks": ",".join(sorted({t.task for t in trials})), "storage": str(storage)},
-        description=sweep_description(plan, args, report_dir, tracking_uri, campaign))
-
-
-def sweep_description(plan: SweepPlan, args: argparse.Namespace, report_dir: Path,
-                      tracking_uri: str, campaign: tuple[str, list[str], Path] | None = None
-                      ) -> str:
-    """The sweep's parent run's description (markdown, shown on its page in the MLflow UI):
-    what the sweep is, where its trials and its report are, and how to rebuild the report."""
-    trials = plan.trials
-    algos = ", ".join(sorted({t.algo for t in trials}))
-    tasks = ", ".join(sorted({t.task for t in trials}))
-    swept = ", ".join(sorted({name for t in trials for name in t.swept}))
-    count = f"{len(trials)} trial{'s' if len(trials) != 1 else ''}"
-    lines = [
-        f"Sweep `{plan.experiment}`: {count} of {algos} on {plan.suite.name} ({tasks}), profile "
-        f"`{args.profile}`, ablation `{args.ablation}`{f', sweeping {swept}' if swept else ''}. "
-        f"One child run per trial, named from suite, task, algo, swept values and seed; this "
-        f"run holds the sweep's settings as params.",
-        "",
-        f"Report (written when the sweep ends, also in this run's artifacts, "
-        f"`{schema.ARTIFACT_REPORT}/`): `{report_dir / 'report.html'}` and `report.md` beside "
-        f"it. Rebuild it with",
-        "",
-        f"    {rebuild_command(tracking_uri, [plan.experiment], report_dir)}",
-    ]
-    if campaign is not None:
-        name, experiments, campaign_dir = campaign
-        lines += ["", f"Part of campaign `{name}`, whose report over all its sweeps is "
-                      f"`{campaign_dir / 'report.html'}`; rebuild it with", "",
-                  f"    {rebuild_command(tracking_uri, experiments, campaign_dir)}"]
-    return "\n".join(lines)
-
-
-# The trial table's metric columns: result key -> header.
-TABLE_METRICS = {"step": "step", "eval/score": "score", "train/pair_weight": "pair weight",
-                 "train/loss": "loss"}
-
-
-def table_parameters(trials: list[TrialSpec]) -> dict[str, str]:
-    """The trial table's parameter columns: what tells the trials apart (config key ->
-    header), the swept values included."""
-    swept = sorted({name for trial in trials for name in trial.swept})
-    return {"spec/task": "task", "spec/algo": "algo",
-            **{f"spec/swept/{name}": name for name in swept}, "spec/seed": "seed"}
-
-
-def format_table(rows: list[tuple[TrialSpec, dict[str, Any], Any]]) -> str:
-    """Markdown table: eval/score mean ± std over seeds per task, algo and swept values."""
-    groups: dict[tuple, list[float]] = defaultdict(list)
-    for spec, metrics, error in rows:
-        setting = ", ".join(f"{k}={v}" for k, v in spec.swept.items())
-        score = metrics.get(schema.SCORE)
-        groups[(spec.task, spec.algo, setting)].append(
-            math.nan if error is not None or score is None else float(score))
-    lines = ["| task | algo | setting | eval/score (mean ± std) | seeds |", "|---|---|---|---|---|"]
-    for (task, algo, setting), scores in sorted(groups.items()):
-        done = [s for s in scores if not math.isnan(s)]
-        cell = "{:.1f} ± {:.1f}".format(*mean_std(done)) if done else "—"
-        lines.append(f"| {task} | {algo} | {setting or '-'} | {cell} | {len(done)}/{len(scores)} |")
-    return "\n".join(lines)
 
 
 def _check_datasets(plans: list[SweepPlan]) -> None:

@@ -32,8 +32,9 @@ from ray.tune.search import ConcurrencyLimiter, Searcher
 from ray.tune.search.variant_generator import parse_spec_vars
 
 from preforl.suites import get_suite
+from sweeps.describe import write_report
 from sweeps.grouped import OBJECTIVE, member_file
-from sweeps.mlflow_callback import MlflowSweepCallback
+from sweeps.mlflow_callback import MlflowSweepCallback, error_text
 from sweeps.search import SEARCH_ABLATION, Dist, GroupSpec, SearchPlan
 from sweeps.space import TrialSpec
 from tracking import schema
@@ -270,9 +271,7 @@ class SearchMlflowCallback(MlflowSweepCallback):
         self._outbox.put(partial(self._log_group_completion, trial, trial.checkpoint, step))
 
     def on_trial_error(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
-        from sweeps.mlflow_callback import _error_text
-
-        self._outbox.put(partial(self._log_group_error, trial, _error_text(trial)))
+        self._outbox.put(partial(self._log_group_error, trial, error_text(trial)))
 
     def _log_result(self, trial: Any, result: dict, timestamp: int) -> None:
         members = result.get("members", {})
@@ -347,7 +346,6 @@ def tune_search(args: argparse.Namespace, plan: Any, storage: Path, report_dir: 
 
     from sweeps.executor import trial_resources
     from sweeps.grouped import train_group
-    from sweeps.run import _write_report
 
     search: SearchPlan = plan.search
     resources = trial_resources(args.cpus_per_trial, args.gpus_per_trial, args.eval_workers)
@@ -398,7 +396,7 @@ def tune_search(args: argparse.Namespace, plan: Any, storage: Path, report_dir: 
           f"experiment {plan.experiment!r} at {tracking_uri} (one run per configuration, task "
           f"and seed, tag config)\n  mlflow ui --backend-store-uri {tracking_uri}\nRay "
           f"results: {storage / plan.experiment}")
-    _write_report(tracking_uri, [plan.experiment], report_dir)
+    write_report(tracking_uri, [plan.experiment], report_dir)
     return 1 if failed else 0
 
 

@@ -11,7 +11,8 @@ from types import SimpleNamespace
 
 import pytest
 
-from sweeps.run import parser, plan_sweep, sweep_callback
+from sweeps.describe import sweep_callback
+from sweeps.run import parser, plan_sweep
 from tests.servers import mlflow_server  # noqa: F401
 from tracking import schema
 from tracking.mlflow_logger import experiment_id, make_client

@@ -16,7 +16,7 @@ from preforl.catalog import get_spec
 from tracking.results import RunResult
 from tracking.tables import PAPER_NAMES, mean_std
 
-__all__ = ["sigma_effect", "training_curves"]
+__all__ = ["panel_grid", "save_figure", "sigma_effect", "training_curves"]
 
 _COLOURS = {"preforl": "tab:blue", "bc": "tab:orange", "cpl": "tab:green"}
 _ORDER = {algo: i for i, algo in enumerate(_COLOURS)}
@@ -30,7 +30,7 @@ def training_curves(results: list[RunResult], suite: str, path: Path) -> Path | 
     if not runs:
         return None
     tasks = [t for t in get_spec(suite).tasks if any(r.task == t for r in runs)]
-    fig, axes = _grid(len(tasks))
+    fig, axes = panel_grid(len(tasks))
     for ax, task in zip(axes, tasks, strict=False):
         groups: dict[tuple[str, str], list[RunResult]] = defaultdict(list)
         for run in runs:
@@ -51,7 +51,7 @@ def training_curves(results: list[RunResult], suite: str, path: Path) -> Path | 
         ax.tick_params(labelsize=7)
         ax.legend(fontsize=7)
     fig.suptitle(f"Figure 3: training curves, {suite} (mean ± std over seeds)", fontsize=10)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def sigma_effect(results: list[RunResult], path: Path) -> Path | None:
@@ -61,7 +61,7 @@ def sigma_effect(results: list[RunResult], path: Path) -> Path | None:
     if not runs:
         return None
     suites = sorted({r.suite for r in runs}, key=lambda s: (s != "metaworld", s))
-    fig, axes = _grid(len(suites), columns=2)
+    fig, axes = panel_grid(len(suites), columns=2)
     for ax, suite in zip(axes, suites, strict=False):
         sigmas = sorted({float(r.params["sigma"]) for r in runs if r.suite == suite})
         for task in [t for t in get_spec(suite).tasks if any(r.task == t for r in runs)]:
@@ -79,7 +79,7 @@ def sigma_effect(results: list[RunResult], path: Path) -> Path | None:
         ax.set_title(suite, fontsize=9)
         ax.legend(fontsize=7)
     fig.suptitle("Figure 4: effect of the noise level σ (mean ± std over seeds)", fontsize=10)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _mean_curve(runs: list[RunResult]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -93,7 +93,7 @@ def _mean_curve(runs: list[RunResult]) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return steps, np.array(means), np.array(stds)
 
 
-def _grid(panels: int, columns: int = 4) -> tuple[Figure, list]:
+def panel_grid(panels: int, columns: int = 4) -> tuple[Figure, list]:
     columns = min(columns, panels)
     rows = math.ceil(panels / columns)
     fig = Figure(figsize=(max(3.6 * columns, 6.5), 2.9 * rows + 0.6), layout="constrained")
@@ -103,6 +103,6 @@ def _grid(panels: int, columns: int = 4) -> tuple[Figure, list]:
     return fig, axes
 
 
-def _save(fig: Figure, path: Path) -> Path:
+def save_figure(fig: Figure, path: Path) -> Path:
     fig.savefig(path, dpi=110)
     return path

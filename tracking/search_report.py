@@ -24,7 +24,7 @@ from mlflow.entities import Run
 from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID
 
 from tracking import schema
-from tracking.figures import _grid, _save
+from tracking.figures import panel_grid, save_figure
 from tracking.objective import group_score_ci
 from tracking.results import LoadedRuns, RunResult
 
@@ -203,7 +203,7 @@ def _scatter(section: SearchSection, path: Path) -> Path | None:
     value (error bar: 95% CI); stopped configurations hollow, at their score when stopped."""
     if not section.searched or not (section.complete or section.stopped):
         return None
-    fig, axes = _grid(len(section.searched), columns=3)
+    fig, axes = panel_grid(len(section.searched), columns=3)
     for ax, name in zip(axes, section.searched, strict=False):
         texts = [c.values.get(name, "?") for c in section.complete + section.stopped]
         numeric = all(_number(t) is not None for t in texts)
@@ -229,7 +229,7 @@ def _scatter(section: SearchSection, path: Path) -> Path | None:
         ax.tick_params(labelsize=7)
         ax.legend(fontsize=7)
     fig.suptitle(f"{section.sweep}: score against each searched hyperparameter", fontsize=10)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def add_search_sections(client: MlflowClient, runs: LoadedRuns, out: Path, markdown: Path,
