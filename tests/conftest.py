@@ -1,11 +1,21 @@
-"""Shared fixtures: a synthetic toy dataset whose expert action is a known function of state."""
+"""Shared fixtures: a synthetic toy dataset whose expert action is a known function of state,
+and a local 2-core Ray for the modules that run real sweeps, with a reader of their runs."""
+
+import contextlib
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
+from mlflow import MlflowClient
 
 from preforl.data.trajectories import Episode, TrajectoryDataset
 
 TOY_OBS, TOY_ACT = 6, 3
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def toy_expert(obs: np.ndarray) -> np.ndarray:
@@ -60,3 +70,53 @@ def assert_matches_one_env_loop(make_env, obs_dim, act_dim, seeds, encoder=None,
         assert (a.seed, a.length, a.success) == (b.seed, b.length, b.success)
         assert a.episode_return == pytest.approx(b.episode_return, rel=tolerance, abs=1e-9)
     return vectorised
+
+
+@pytest.fixture(scope="module")
+def local_ray(tmp_path_factory):
+    """A local 2-core Ray for one test module, its workers reading a fresh datasets folder and
+    importing the repository and ``tests/`` (test trainables live there)."""
+    import ray
+
+    datasets = tmp_path_factory.mktemp("datasets")
+    saved = {k: os.environ.get(k) for k in ("MINARI_DATASETS_PATH", "PYTHONPATH")}
+    os.environ["MINARI_DATASETS_PATH"] = str(datasets)  # inherited by Ray's workers
+    os.environ["PYTHONPATH"] = f"{ROOT}{os.pathsep}{ROOT / 'tests'}"
+    ray.init(num_cpus=2, include_dashboard=False)
+    yield
+    ray.shutdown()
+    for key, value in saved.items():
+        if value is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = value
+
+
+def sweep_runs(uri, experiment):
+    """A sweep's MLflow client, its one parent run and its child runs (each under the parent)."""
+    client = MlflowClient(uri)
+    runs = client.search_runs([client.get_experiment_by_name(experiment).experiment_id])
+    parents = [r for r in runs if "sweep" in r.data.tags]
+    kids = [r for r in runs if "trial_key" in r.data.tags]
+    assert len(parents) == 1
+    assert all(r.data.tags["mlflow.parentRunId"] == parents[0].info.run_id for r in kids)
+    return client, parents[0], kids
+
+
+def start_and_stop(argv, env, ready, stop=signal.SIGKILL, wait_s=400):
+    """Starts a sweep driver (``argv``, in the repository root, in its own session), waits up to
+    ``wait_s`` for a file matching the glob ``ready`` (a ``Path``: folder / pattern), then stops
+    it: Ctrl-C first when ``stop`` is SIGINT (Tune saves its state and stops), then SIGKILL of
+    its whole session (the driver and its local Ray)."""
+    driver = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + wait_s
+    while time.time() < deadline and not list(ready.parent.glob(ready.name)):
+        time.sleep(1)
+    assert list(ready.parent.glob(ready.name)), f"nothing matched {ready} in {wait_s} s"
+    if stop == signal.SIGINT:
+        driver.send_signal(signal.SIGINT)
+        driver.wait(timeout=120)
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(driver.pid, signal.SIGKILL)
+    driver.wait()

@@ -1,12 +1,9 @@
 """Campaigns: a TOML list of sweeps run in order, resumed after a kill, refused when malformed,
 and estimated by --dry-run without starting anything."""
 
-import contextlib
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -14,6 +11,7 @@ from mlflow import MlflowClient
 
 from sweeps.campaign import load_campaign
 from sweeps.run import main
+from tests.conftest import start_and_stop
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_SET = ('set = { steps = 30, eval_every = 15, hidden = [16, 16], batch_size = 8, k = 20, '
@@ -110,16 +108,7 @@ def test_a_killed_campaign_resumes_with_one_finished_run_per_trial(tmp_path):
     path = write_campaign(tmp_path, TINY)
     argv = [sys.executable, "sweeps/run.py", "--campaign", str(path), "--num-cpus", "2",
             "--storage", str(tmp_path / "ray"), "--tracking-uri", uri]
-    driver = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.time() + 400
-    second = tmp_path / "ray" / "tiny-second"
-    while time.time() < deadline and not list(second.glob("*/checkpoint_000000")):
-        time.sleep(1)
-    assert list(second.glob("*/checkpoint_000000")), "the second sweep never reported"
-    with contextlib.suppress(ProcessLookupError):  # the driver and its local Ray processes
-        os.killpg(driver.pid, signal.SIGKILL)
-    driver.wait()
+    start_and_stop(argv, env, tmp_path / "ray" / "tiny-second" / "*" / "checkpoint_000000")
     again = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
     assert again.returncode == 2 and "pass --resume" in again.stderr
     resumed = subprocess.run([*argv, "--resume"], cwd=ROOT, env=env, capture_output=True,

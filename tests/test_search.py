@@ -3,22 +3,20 @@ before Ray starts, configurations named from their values, searchers that resume
 stopped, and the trainable that trains a configuration's seeds in turn. The searches on local
 2-core Ray (random, Optuna, ASHA, a SIGKILLed and resumed search) are at the end."""
 
-import contextlib
 import dataclasses
 import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 import torch
-from mlflow import MlflowClient
 
 from preforl.suites import get_suite
 from sweeps.run import main, parser, plan_sweep
 from sweeps.search import GroupSpec, parse_space
+from tests.conftest import start_and_stop, sweep_runs
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = ["--suite", "metaworld", "--tasks", "button-press", "--profile", "quick",
@@ -319,35 +317,6 @@ def test_a_configuration_trains_each_seed_exactly_as_alone_and_resumes(monkeypat
 
 
 # -- searches on local Ray --------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def local_ray(tmp_path_factory):
-    import ray
-
-    datasets = tmp_path_factory.mktemp("datasets")
-    saved = {k: os.environ.get(k) for k in ("MINARI_DATASETS_PATH", "PYTHONPATH")}
-    os.environ["MINARI_DATASETS_PATH"] = str(datasets)  # inherited by Ray's workers
-    os.environ["PYTHONPATH"] = f"{ROOT}{os.pathsep}{ROOT / 'tests'}"
-    ray.init(num_cpus=2, include_dashboard=False)
-    yield
-    ray.shutdown()
-    for key, value in saved.items():
-        if value is None:
-            os.environ.pop(key, None)
-        else:
-            os.environ[key] = value
-
-
-def children(uri, experiment):
-    client = MlflowClient(uri)
-    exp = client.get_experiment_by_name(experiment)
-    runs = client.search_runs([exp.experiment_id])
-    parents = [r for r in runs if "sweep" in r.data.tags]
-    kids = [r for r in runs if "trial_key" in r.data.tags]
-    assert len(parents) == 1
-    assert all(r.data.tags["mlflow.parentRunId"] == parents[0].info.run_id for r in kids)
-    return client, parents[0], kids
-
-
 def by_config(kids):
     groups = {}
     for run in kids:
@@ -360,7 +329,7 @@ def test_random_search_logs_one_run_per_configuration_and_seed(local_ray, tmp_pa
     assert main([*SEARCH, "--num-samples", "4", "--seeds", "2", "--storage",
                  str(tmp_path / "ray"), "--tracking-uri", uri, "--experiment", "rnd"]) == 0
     out = capsys.readouterr().out
-    client, parent, kids = children(uri, "rnd")
+    client, parent, kids = sweep_runs(uri, "rnd")
     groups = by_config(kids)
     assert len(groups) == 4 and all(len(runs) == 2 for runs in groups.values())
     assert parent.data.params["search"] == "random" and parent.data.params["seeds"] == "2"
@@ -392,7 +361,7 @@ def test_optuna_search_runs_and_logs_its_configurations(local_ray, tmp_path):
     assert main([*SEARCH, "--search", "optuna", "--num-samples", "3", "--seeds", "2",
                  "--max-concurrent", "2", "--storage", str(tmp_path / "ray"),
                  "--tracking-uri", uri, "--experiment", "tpe"]) == 0
-    _, parent, kids = children(uri, "tpe")
+    _, parent, kids = sweep_runs(uri, "tpe")
     groups = by_config(kids)
     assert parent.data.params["search"] == "optuna"
     assert len(groups) == 3 and all(len(runs) == 2 for runs in groups.values())
@@ -419,7 +388,7 @@ def test_asha_stops_a_clearly_bad_configuration_and_says_so(local_ray, tmp_path,
                  "--storage", str(tmp_path / "ray"), "--tracking-uri", uri,
                  "--experiment", "asha"], trainable=sigma_scored_trainable) == 0
     out = capsys.readouterr().out
-    client, _, kids = children(uri, "asha")
+    client, _, kids = sweep_runs(uri, "asha")
     groups = by_config(kids)
     assert len(groups) == 2
     good, bad = (next(runs for runs in groups.values() if runs[0].data.params["sigma"] == s)
@@ -454,19 +423,8 @@ def test_a_killed_search_resumes_with_its_searcher_and_one_run_per_member(tmp_pa
                "--max-concurrent", "1", "--search-seed", "7"]
     argv = [sys.executable, "sweeps/run.py", *options, "--num-cpus", "2", "--storage",
             str(tmp_path / "ray"), "--tracking-uri", uri, "--experiment", "kill"]
-    driver = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.time() + 400
     state = tmp_path / "ray" / "kill"
-    while time.time() < deadline and not list(state.glob("*/checkpoint_000001")):
-        time.sleep(1)
-    assert list(state.glob("*/checkpoint_000001")), "no trial reported in time"
-    if stop == signal.SIGINT:
-        driver.send_signal(signal.SIGINT)  # Ctrl-C: Tune saves its state and stops
-        driver.wait(timeout=120)
-    with contextlib.suppress(ProcessLookupError):  # the driver and its local Ray processes
-        os.killpg(driver.pid, signal.SIGKILL)
-    driver.wait()
+    start_and_stop(argv, env, state / "*" / "checkpoint_000001", stop)
     resumed = subprocess.run([*argv, "--resume"], cwd=ROOT, env=env, capture_output=True,
                              text=True, timeout=900)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
@@ -476,7 +434,7 @@ def test_a_killed_search_resumes_with_its_searcher_and_one_run_per_member(tmp_pa
     straight = searcher(search_plan)
     straight.set_search_properties("objective", "max", tune_space(search_plan))
     expected = suggest_keys(straight, search_plan, 3)
-    _, _, kids = children(uri, "kill")
+    _, _, kids = sweep_runs(uri, "kill")
     groups = by_config(kids)
     assert sorted(groups) == sorted(expected)
     assert sorted(r.info.run_name for r in kids) == sorted(

@@ -1,21 +1,19 @@
 """The sweep service on local 2-core Ray with a sqlite MLflow store in a temp dir."""
 
-import contextlib
 import json
 import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
-from mlflow import MlflowClient
 
 from preforl.errors import ConfigError
 from preforl.suites import get_suite
 from sweeps.run import main
 from sweeps.space import expand_trials, parse_grids
+from tests.conftest import start_and_stop, sweep_runs
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--suite", "metaworld", "--tasks", "button-press", "--profile", "quick",
@@ -152,7 +150,7 @@ def test_a_replayed_report_adds_no_metric_points(tmp_path, caplog):
     assert not caplog.records
     resumed._log_result(FakeTrial(spec), {"history": [{"step": 15, "train/loss": 9.0}]}, 4000)
     assert "train/loss = 9.0 at step 15 again, 0.125 the first time" in caplog.text
-    client, kids = children(uri, "replay")
+    client, _, kids = sweep_runs(uri, "replay")
     history = {key: [(m.step, m.value) for m in client.get_metric_history(kids[0].info.run_id,
                                                                           key)]
                for key in ("train/loss", "eval/score")}
@@ -161,35 +159,6 @@ def test_a_replayed_report_adds_no_metric_points(tmp_path, caplog):
 
 
 # -- real sweeps on local Ray -----------------------------------------------------------------
-@pytest.fixture(scope="module")
-def local_ray(tmp_path_factory):
-    import ray
-
-    datasets = tmp_path_factory.mktemp("datasets")
-    saved = {k: os.environ.get(k) for k in ("MINARI_DATASETS_PATH", "PYTHONPATH")}
-    os.environ["MINARI_DATASETS_PATH"] = str(datasets)  # inherited by Ray's workers
-    os.environ["PYTHONPATH"] = str(ROOT)
-    ray.init(num_cpus=2, include_dashboard=False)
-    yield
-    ray.shutdown()
-    for key, value in saved.items():
-        if value is None:
-            os.environ.pop(key, None)
-        else:
-            os.environ[key] = value
-
-
-def children(uri, experiment):
-    client = MlflowClient(uri)
-    exp = client.get_experiment_by_name(experiment)
-    runs = client.search_runs([exp.experiment_id])
-    parents = [r for r in runs if "sweep" in r.data.tags]
-    kids = [r for r in runs if "trial_key" in r.data.tags]
-    assert len(parents) == 1
-    assert all(r.data.tags["mlflow.parentRunId"] == parents[0].info.run_id for r in kids)
-    return client, kids
-
-
 def pendulum_jobs():
     """Three evaluation jobs, each with its own env factory (episode lengths 40, 41, 42)."""
     import functools
@@ -259,7 +228,7 @@ def test_small_ablation_sweep_logs_every_trial(local_ray, tmp_path, capsys):
         assert column in header, header
     assert "spec" not in header and "TensorBoard" not in captured.out + captured.err
     assert not list((tmp_path / "ray" / "abl").glob("*/events.out.tfevents*"))
-    client, kids = children(uri, "abl")
+    client, _, kids = sweep_runs(uri, "abl")
     report = tmp_path / "reports" / "abl"  # built at the end of the sweep, logged to its parent
     table = (report / "report.md").read_text()
     assert "| Task | PREFORL [sigma=0.01] (ours) | PREFORL [sigma=0.05] (ours) |" in table
@@ -295,7 +264,7 @@ def test_resume_of_a_sweep_killed_before_tune_saved_its_state(local_ray, tmp_pat
     (state / ".validate_storage_marker").write_text("")
     assert main([*LOCAL, "--algos", "bc", "--seeds", "1", "--storage", str(tmp_path / "ray"),
                  "--tracking-uri", uri, "--experiment", "early", "--resume"]) == 0
-    _, kids = children(uri, "early")
+    _, _, kids = sweep_runs(uri, "early")
     assert [(r.info.run_name, r.info.status) for r in kids] == [
         ("metaworld-button-press-bc-seed0", "FINISHED")]
 
@@ -312,7 +281,7 @@ def test_a_resumed_sweep_logs_what_its_run_lacks_from_rays_storage(local_ray, tm
     assert main([*argv, "--tracking-uri", again, "--resume"]) == 0
     records = []
     for uri in (first, again):
-        client, kids = children(uri, "lost")
+        client, _, kids = sweep_runs(uri, "lost")
         (run,) = kids
         records.append((run.info.status, run.data.params, {
             key: [(m.step, m.value) for m in client.get_metric_history(run.info.run_id, key)]
@@ -358,7 +327,7 @@ def test_crashed_trial_is_retried_from_its_checkpoint(local_ray, tmp_path):
     # (Ray may not keep the crashed attempt's row in result.json, so only the last is checked)
     assert [r["step"] for r in results] in ([10, 20], [20])
     assert (results[-1]["step"], results[-1]["iterations_since_restore"]) == (20, 1)
-    _, kids = children(uri, "crash")
+    _, _, kids = sweep_runs(uri, "crash")
     assert len(kids) == 1 and kids[0].info.status == "FINISHED"
 
 
@@ -379,7 +348,7 @@ def test_failing_trial_is_reported_and_the_others_finish(local_ray, tmp_path, ca
     assert "FAILED metaworld-button-press-bc-seed1" in captured.err
     assert "seed 1 is broken on purpose" in captured.err
     assert "| button-press | bc | - |" in captured.out and "1/2 |" in captured.out
-    _, kids = children(uri, "fail")
+    _, _, kids = sweep_runs(uri, "fail")
     status = {r.info.run_name: r.info.status for r in kids}
     assert status == {"metaworld-button-press-bc-seed0": "FINISHED",
                       "metaworld-button-press-bc-seed1": "FAILED"}
@@ -395,22 +364,11 @@ def test_killed_sweep_resumes_with_one_run_per_trial(tmp_path, stop):
     argv = [sys.executable, "sweeps/run.py", *LOCAL, "--set", "steps=60", "--algos",
             "preforl,bc", "--seeds", "2", "--storage", str(tmp_path / "ray"),
             "--tracking-uri", uri, "--experiment", "kill"]
-    driver = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.time() + 300
-    state = tmp_path / "ray" / "kill"
-    while time.time() < deadline and not list(state.glob("*/checkpoint_000001")):
-        time.sleep(1)
-    if stop == signal.SIGINT:
-        driver.send_signal(signal.SIGINT)  # Ctrl-C: Tune saves its state and stops
-        driver.wait(timeout=120)
-    with contextlib.suppress(ProcessLookupError):  # the driver and its local Ray processes
-        os.killpg(driver.pid, signal.SIGKILL)
-    driver.wait()
+    start_and_stop(argv, env, tmp_path / "ray" / "kill" / "*" / "checkpoint_000001", stop, 300)
     resumed = subprocess.run([*argv, "--resume"], cwd=ROOT, env=env, capture_output=True,
                              text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
-    _, kids = children(uri, "kill")
+    _, _, kids = sweep_runs(uri, "kill")
     assert sorted(r.info.run_name for r in kids) == sorted(
         f"metaworld-button-press-{a}-seed{s}" for a in ("preforl", "bc") for s in (0, 1))
     assert all(r.info.status == "FINISHED" for r in kids)
