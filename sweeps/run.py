@@ -387,9 +387,10 @@ def parser(kind: type[argparse.ArgumentParser] = argparse.ArgumentParser
     p.add_argument("--num-cpus", type=at_least(1), help="CPUs of the local Ray (default: all)")
     p.add_argument("--cpus-per-trial", type=at_least(1), default=1,
                    help="CPUs of a trial's training")
-    p.add_argument("--eval-workers", type=at_least(0), default=1,
-                   help="Ray tasks (1 CPU each) that evaluate beside the trial's own process; "
-                        "0 = the trial plays every episode (the policy on its GPU if it has one)")
+    p.add_argument("--eval-workers", type=at_least(0), default=0,
+                   help="Ray tasks (1 CPU each) that evaluate beside the trial's own process "
+                        "(default 0: the trial plays every episode, the policy on its GPU if it "
+                        "has one; the fastest layout when trials outnumber CPUs)")
     p.add_argument("--gpus-per-trial", type=_gpus, default=0.0, help="GPUs per trial (0.5 ok)")
     p.add_argument("--max-failures", type=at_least(0), default=2,
                    help="retries of a failing trial")

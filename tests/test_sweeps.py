@@ -20,7 +20,7 @@ TINY = ["--suite", "metaworld", "--tasks", "button-press", "--profile", "quick",
         "--set", "steps=20", "--set", "eval_every=10", "--set", "hidden=16,16",
         "--set", "batch_size=8", "--set", "k=20", "--set", "window=40", "--set", "log_every=5",
         "--eval-episodes", "2"]
-LOCAL = [*TINY, "--num-cpus", "2"]
+LOCAL = [*TINY, "--num-cpus", "2", "--eval-workers", "1"]  # a trial and its evaluation task
 
 
 # -- search spaces ----------------------------------------------------------------------------
