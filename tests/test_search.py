@@ -195,6 +195,19 @@ def test_asha_rungs_are_saved_and_restored_by_the_scheduler_state_callback():
     assert asha()._brackets[0].on_result(newcomer, 10, 20.0) == TrialScheduler.CONTINUE
 
 
+def test_the_search_table_shows_searched_floats_to_four_digits_and_the_rest_as_logged():
+    from tracking.search_report import ConfigScore, SearchSection
+
+    best = ConfigScore("metaworld-preforl-sigma=0.0022-k=20-policy=gaussian-637bf062",
+                       {"sigma": "0.002195163083876032", "k": "20", "policy": "gaussian"},
+                       (57.5, 55.0, 60.0), 2)
+    section = SearchSection("s", "optuna", "sigma=loguniform:0.002:0.2", "mean", "asha",
+                            ["sigma", "k", "policy"], [best], [], 0)
+    row = next(line for line in section.markdown() if line.startswith("| 1 |"))
+    assert row == ("| 1 | metaworld-preforl-sigma=0.0022-k=20-policy=gaussian-637bf062 | 0.002195 "
+                   "| 20 | gaussian | 57.5 [55.0, 60.0] | 2 |")
+
+
 def test_the_objective_pools_tasks_and_seeds_on_each_suites_scale():
     from tracking.objective import group_score, group_score_ci, normalised
 

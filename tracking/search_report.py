@@ -75,7 +75,7 @@ class SearchSection:
         return lines
 
     def _rows(self) -> list[list[str]]:
-        return [[str(i), c.key, *(c.values.get(n, "?") for n in self.searched),
+        return [[str(i), c.key, *(_shown(c.values.get(n, "?")) for n in self.searched),
                  f"{c.score[0]:.1f} [{c.score[1]:.1f}, {c.score[2]:.1f}]", str(c.runs)]
                 for i, c in enumerate(self.complete[:TOP], 1)]
 
@@ -191,6 +191,13 @@ def _number(text: str) -> float | None:
     except ValueError:
         return None
     return value if math.isfinite(value) else None
+
+
+def _shown(text: str) -> str:
+    """A searched value as the table shows it: a float to 4 significant digits (the full value
+    is the run's MLflow param), anything else as logged."""
+    value = _number(text)
+    return text if value is None or value.is_integer() else f"{value:.4g}"
 
 
 def _position(text: str, *, numeric: bool, categories: list[str]) -> float:
