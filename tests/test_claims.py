@@ -212,3 +212,9 @@ def test_report_claims_section(claims_store, tmp_path):
     assert '<table class="claims">' in page and setting in page.replace("&#x27;", "'")
     assert {path.name for _, path in report.figures} >= {"claim_bc-metaworld.png",
                                                          "claim_lambda.png"}
+    # the tables hold the rows with runs; the claims no run bears on get one line, not rows
+    assert "| no runs |" not in markdown and "no runs</td>" not in page
+    idle = next(line for line in markdown.splitlines() if line.startswith("No run of these"))
+    assert "sigma-large (Figure 4 (left))" in idle and "cpl-metaworld (Table 8)" in idle
+    assert "bc-metaworld" not in idle and "lambda" not in idle.replace("(", " ").split()
+    assert "- **sigma-large**" not in markdown and "- **bc-metaworld**" in markdown

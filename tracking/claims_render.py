@@ -88,12 +88,29 @@ def _claim_line(claim: Claim, counts: Counter) -> tuple[str, str, str]:
     return claim.id, text, ", ".join(f"{n} {outcome}" for outcome, n in sorted(counts.items()))
 
 
+def _measured(rows: list[ClaimRow]) -> tuple[list[ClaimRow], list[tuple[Claim, Counter]], str]:
+    """The rows with runs, their claims with tallies, and one line naming the claims that no
+    run of these experiments bears on (their rows stay in claims.csv), or ""."""
+    measured = [row for row in rows if row.verdict is not None]
+    claims = _claims(rows)
+    idle = [claim for claim, counts in claims if set(counts) == {"no runs"}]
+    line = ("No run of these experiments bears on " + ", ".join(
+        f"{claim.id} ({claim.where.split(';')[0]})" for claim in idle)
+        + ": their rows (no runs) are in claims.csv.") if idle else ""
+    return measured, [(c, n) for c, n in claims if c not in idle], line
+
+
 def claims_markdown(rows: list[ClaimRow]) -> str:
+    measured, claims, idle = _measured(rows)
     lines = [CLAIMS_NOTE, "", RULE, ""]
     lines += [f"- **{cid}**: {text}. Rows: {tally}." for cid, text, tally in
-              (_claim_line(c, n) for c, n in _claims(rows))]
-    lines += ["", "| " + " | ".join(HEADERS) + " |", "|---" * len(HEADERS) + "|"]
-    lines += ["| " + " | ".join(c.replace("|", "\\|") for c in cells(row)) + " |" for row in rows]
+              (_claim_line(c, n) for c, n in claims)]
+    if measured:
+        lines += ["", "| " + " | ".join(HEADERS) + " |", "|---" * len(HEADERS) + "|"]
+        lines += ["| " + " | ".join(c.replace("|", "\\|") for c in cells(row)) + " |"
+                  for row in measured]
+    if idle:
+        lines += ["", idle]
     return "\n".join(lines)
 
 
@@ -108,12 +125,13 @@ _EFFECT = ' class="effect"'
 
 
 def claims_html(rows: list[ClaimRow]) -> str:
+    measured, claims, idle = _measured(rows)
     items = "".join(f"<li><b>{html.escape(cid)}</b>: {html.escape(text)}. Rows: "
                     f"{html.escape(tally)}.</li>"
-                    for cid, text, tally in (_claim_line(c, n) for c, n in _claims(rows)))
+                    for cid, text, tally in (_claim_line(c, n) for c, n in claims))
     head = "".join(f"<th>{html.escape(h)}</th>" for h in HEADERS)
     body = []
-    for row in rows:
+    for row in measured:
         values = cells(row)
         tds = [f"<td{_EFFECT if h.startswith('Effect') else ''}>{html.escape(v)}</td>"
                for h, v in zip(HEADERS, values[:-1], strict=False)]
@@ -122,8 +140,9 @@ def claims_html(rows: list[ClaimRow]) -> str:
     rule = re.sub(r"\*([^*]+)\*", r"<em>\1</em>", html.escape(RULE))
     return (f'<p class="legend">{html.escape(CLAIMS_NOTE)}</p>'
             f'<p class="legend">{rule}</p><ul>{items}</ul>'
-            f'<table class="claims"><thead><tr>{head}</tr></thead>'
-            f"<tbody>{''.join(body)}</tbody></table>")
+            + (f'<table class="claims"><thead><tr>{head}</tr></thead>'
+               f"<tbody>{''.join(body)}</tbody></table>" if body else "")
+            + (f"<p>{html.escape(idle)}</p>" if idle else ""))
 
 
 def write_claims_csv(rows: list[ClaimRow], path: Path) -> Path:
