@@ -7,7 +7,10 @@ sum of its trials' own compute time (training + evaluation seconds each trial re
 Reads each trial folder's ``result.json`` (one line per report). Overhead = 1 - compute /
 (wall x concurrency), where concurrency is the most trials that ran at once; a trial's own
 overhead (start-up, dataset load, checkpoints, reporting) is its run time minus its compute.
-A trial is counted when it reported its last step (``step`` = its config's ``steps``).
+A trial is counted as finished when it reported its last step (``step`` = its config's
+``steps``; a search trial, whose steps its profile sets, when it reached the longest trial's
+step: trials a scheduler stopped early are not finished). A search trial's compute is the sum
+over its members (its seeds).
 """
 
 from __future__ import annotations
@@ -23,9 +26,16 @@ class TrialTimes:
     name: str
     start: float  # epoch seconds of the first report minus that report's own duration
     end: float  # epoch seconds of the last report
-    compute: float  # sum of train_seconds + eval_seconds over its reports
+    compute: float  # sum of train_seconds + eval_seconds over its reports (and members)
     run: float  # Tune's time_total_s at the last report (retries add theirs)
-    finished: bool
+    step: int  # its last report's step
+    steps: int | None  # its budget (config steps), None where the profile sets it (searches)
+
+
+def _compute(report: dict) -> float:
+    """A report's training + evaluation seconds: a search trial's are its members' sum."""
+    parts = list(report.get("members", {}).values()) or [report]
+    return sum(part.get("train_seconds", 0.0) + part.get("eval_seconds", 0.0) for part in parts)
 
 
 def trial_times(folder: Path) -> TrialTimes | None:
@@ -33,11 +43,11 @@ def trial_times(folder: Path) -> TrialTimes | None:
              if line.strip()] if (folder / "result.json").exists() else []
     if not lines:
         return None
-    steps = int(lines[-1]["config"]["spec"]["values"].get("steps", 0) or 0) or None
-    compute = sum(r.get("train_seconds", 0.0) + r.get("eval_seconds", 0.0) for r in lines)
+    spec = lines[-1]["config"].get("spec", {})
+    steps = int(spec.get("values", {}).get("steps", 0) or 0) or None
     return TrialTimes(folder.name, lines[0]["timestamp"] - lines[0]["time_this_iter_s"],
-                      lines[-1]["timestamp"], compute, lines[-1]["time_total_s"],
-                      steps is None or lines[-1]["step"] >= steps)
+                      lines[-1]["timestamp"], sum(_compute(r) for r in lines),
+                      lines[-1]["time_total_s"], int(lines[-1]["step"]), steps)
 
 
 def concurrency(trials: list[TrialTimes]) -> int:
@@ -54,7 +64,8 @@ def summary(experiments: list[Path]) -> dict[str, float]:
               for t in [trial_times(sub)] if t is not None]
     if not trials:
         raise SystemExit("no trial has reported yet")
-    finished = [t for t in trials if t.finished]
+    budget = max(t.step for t in trials)  # where no trial says its own: the longest one's
+    finished = [t for t in trials if t.step >= (t.steps or budget)]
     wall = max(t.end for t in trials) - min(t.start for t in trials)
     parallel = concurrency(trials)
     compute = sum(t.compute for t in trials)
