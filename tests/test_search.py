@@ -203,9 +203,15 @@ def test_the_search_table_shows_searched_floats_to_four_digits_and_the_rest_as_l
                        (57.5, 55.0, 60.0), 2)
     section = SearchSection("s", "optuna", "sigma=loguniform:0.002:0.2", "mean", "asha",
                             ["sigma", "k", "policy"], [best], [], 0)
-    row = next(line for line in section.markdown() if line.startswith("| 1 |"))
+    markdown = section.markdown()
+    row = next(line for line in markdown if line.startswith("| 1 |"))
     assert row == ("| 1 | metaworld-preforl-sigma=0.0022-k=20-policy=gaussian-637bf062 | 0.002195 "
                    "| 20 | gaussian | 57.5 [55.0, 60.0] | 2 |")
+    assert "| mean [95% CI] |" in "\n".join(markdown)  # seeds not recorded: no caveat
+    section.seeds = 2  # two seeds: the "interval" is their range, and the section says so
+    markdown = "\n".join(section.markdown())
+    assert "| mean [seeds' range] |" in markdown
+    assert "With 2 seeds per task the bootstrap interval is only the range" in markdown
 
 
 def test_the_objective_pools_tasks_and_seeds_on_each_suites_scale():

@@ -27,6 +27,7 @@ from tracking import schema
 from tracking.figures import panel_grid, save_figure
 from tracking.objective import group_score_ci
 from tracking.results import LoadedRuns, RunResult
+from tracking.verdicts import BOOTSTRAP_MIN_SEEDS
 
 __all__ = ["ConfigScore", "SearchSection", "add_search_sections", "search_sections"]
 
@@ -53,8 +54,14 @@ class SearchSection:
     complete: list[ConfigScore]  # best first
     stopped: list[ConfigScore]
     partial: int  # configurations with a failed or unfinished run
+    seeds: int = 0  # seeds a configuration runs on per task (0: not recorded)
     figure: Path | None = None
     logscale: set[str] = field(default_factory=set)
+
+    @property
+    def interval(self) -> str:
+        """What the score's bracket is: a 95% CI, or with too few seeds only their range."""
+        return "seeds' range" if 0 < self.seeds < BOOTSTRAP_MIN_SEEDS else "95% CI"
 
     @property
     def title(self) -> str:
@@ -67,6 +74,11 @@ class SearchSection:
                  f"{self.partial} with a failed or unfinished run. Score: the {self.statistic} of "
                  f"the configuration's final eval/score over its tasks and seeds (per-suite "
                  f"normalised, tracking/objective.py) with a 95% stratified-bootstrap interval."]
+        if 0 < self.seeds < BOOTSTRAP_MIN_SEEDS:
+            lines.append(f"With {self.seeds} seeds per task the bootstrap interval is only the "
+                         f"range of the seeds' scores, not a 95% interval: a configuration's rank "
+                         f"here is a screening result; rerun the best ones on "
+                         f"{BOOTSTRAP_MIN_SEEDS} or more fresh seeds before trusting it.")
         if self.stopped:
             when = Counter(c.stopped_at for c in self.stopped)
             lines.append("Stopped: " + ", ".join(
@@ -80,7 +92,8 @@ class SearchSection:
                 for i, c in enumerate(self.complete[:TOP], 1)]
 
     def _header(self) -> list[str]:
-        return ["rank", "configuration", *self.searched, f"{self.statistic} [95% CI]", "runs"]
+        return ["rank", "configuration", *self.searched, f"{self.statistic} [{self.interval}]",
+                "runs"]
 
     def markdown(self) -> list[str]:
         parts = [f"## {self.title}", ""]
@@ -175,7 +188,8 @@ def search_sections(client: MlflowClient, runs: LoadedRuns, out: Path) -> list[S
         section = SearchSection(parent.data.tags.get(schema.SWEEP, parent_id),
                                 params["search"], params.get("space", ""), statistic,
                                 params.get("scheduler", "none"), searched, complete, stopped,
-                                partial, logscale=logscale)
+                                partial, seeds=int(params.get("seeds", 0) or 0),
+                                logscale=logscale)
         section.figure = _scatter(section, out / f"search_{_safe(section.sweep)}.png")
         sections.append(section)
     return sections
@@ -207,7 +221,7 @@ def _position(text: str, *, numeric: bool, categories: list[str]) -> float:
 
 def _scatter(section: SearchSection, path: Path) -> Path | None:
     """One panel per searched hyperparameter: each configuration's grouped score against its
-    value (error bar: 95% CI); stopped configurations hollow, at their score when stopped."""
+    value (error bar: ``section.interval``); stopped configurations hollow, at their score when stopped."""
     if not section.searched or not (section.complete or section.stopped):
         return None
     fig, axes = panel_grid(len(section.searched), columns=3)
@@ -222,7 +236,7 @@ def _scatter(section: SearchSection, path: Path) -> Path | None:
             errors = [[c.score[0] - c.score[1] for c in section.complete],
                       [c.score[2] - c.score[0] for c in section.complete]]
             ax.errorbar(xs, ys, yerr=errors, fmt="o", capsize=3, color="tab:blue",
-                        label="ran to the end (95% CI)")
+                        label=f"ran to the end ({section.interval})")
         if section.stopped:
             ax.scatter([x(c.values.get(name, "?")) for c in section.stopped],
                        [c.score[0] for c in section.stopped], facecolors="none",

@@ -28,11 +28,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.stats import t as student_t
 
-__all__ = ["Effect", "MAX_SEEDS", "RULE", "Verdict", "bootstrap_effect", "equivalence",
-           "seeds_needed", "superiority", "welch_difference"]
+__all__ = ["BOOTSTRAP_MIN_SEEDS", "Effect", "MAX_SEEDS", "RULE", "Verdict", "bootstrap_effect",
+           "equivalence", "seeds_needed", "superiority", "welch_difference"]
 
 REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE = "reproduced", "not reproduced", "inconclusive"
 MAX_SEEDS = 10_000  # beyond this, seeds_needed says "more than MAX_SEEDS"
+BOOTSTRAP_MIN_SEEDS = 3  # fewer seeds per task: a bootstrap interval is only their range
 
 RULE = (
     "Verdicts, by one rule. Superiority (A beats B): *reproduced* when the 95% confidence "
@@ -98,7 +99,8 @@ def welch_difference(a: Sequence[float], b: Sequence[float], confidence: float =
     return Effect(point, point - w, point + w, seeds, 2, half_width)
 
 
-def bootstrap_effect(point: float, low: float, high: float, seeds: int, min_seeds: int = 3) -> Effect:
+def bootstrap_effect(point: float, low: float, high: float, seeds: int,
+                     min_seeds: int = BOOTSTRAP_MIN_SEEDS) -> Effect:
     """A bootstrap interval whose half-width shrinks as 1/sqrt(seeds); with a single seed per
     setting the bootstrap sees no spread, so none is assumed."""
     if seeds < 2:
