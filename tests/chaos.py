@@ -19,9 +19,9 @@ process is doing from outside. Fault kinds (``KINDS``), each at a moment drawn f
   request pauses there (up to ``PAUSE_S``) until it is killed. That pause is the only change to
   what a trial does, and only for the one attempt that claims it;
 - ``driver``: the driver and its local Ray SIGKILLed (every process of its session and tree),
-  then ``--resume``;
+  then ``--resume`` (once the tracking server answers);
 - ``tracking``: the tracking server SIGKILLed, restarted on the same port and stores seconds
-  later, while the trials go on;
+  later, while the trials go on and the next faults are injected;
 - ``driver-in-outage`` (not one of ``KINDS``, the slow tests use it): the driver SIGKILLed while
   the server is down and it holds queued writes, then the server back and ``--resume``.
 
@@ -52,6 +52,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -62,14 +63,21 @@ ROOT = Path(__file__).resolve().parents[1]
 CHAOS_ENV = "PREFORL_CHAOS_DIR"  # set only for a chaos sweep's driver (inherited by its workers)
 KINDS = ("train", "eval", "checkpoint", "driver", "tracking")
 PAUSE_S = 90.0  # how long a trial that claimed a checkpoint request waits to be killed
-STEPS, EVAL_EVERY = 400, 200
-# 1 task x {preforl, bc} x 3 seeds = 6 trials, fp32 on CPU, two evaluations each.
-SWEEP = ["--suite", "metaworld", "--tasks", "button-press", "--profile", "quick",
-         "--algos", "preforl,bc", "--seeds", "3", "--set", "precision=fp32",
-         "--set", f"steps={STEPS}", "--set", f"eval_every={EVAL_EVERY}", "--set", "log_every=50",
-         "--set", "hidden=16,16", "--set", "batch_size=8", "--set", "k=20", "--set", "window=40",
-         "--eval-episodes", "2", "--num-cpus", "2", "--eval-workers", "0",
-         "--max-failures", "20"]
+QUEUE_WAIT_S = 60.0  # how long a driver-in-outage fault waits for the driver to queue a write
+EVAL_EVERY = 200
+SHORT_STEPS, LONG_STEPS = 400, 800  # the short form's trials and the long form's (room for 6 faults)
+
+
+def sweep_options(steps: int) -> list[str]:
+    """1 task x {preforl, bc} x 3 seeds = 6 trials, fp32 on CPU, evaluated every EVAL_EVERY."""
+    return ["--suite", "metaworld", "--tasks", "button-press", "--profile", "quick",
+            "--algos", "preforl,bc", "--seeds", "3", "--set", "precision=fp32",
+            "--set", f"steps={steps}", f"eval_every={EVAL_EVERY}", "log_every=50",
+            "hidden=16,16", "batch_size=8", "k=20", "window=40",
+            "--eval-episodes", "2", "--num-cpus", "2", "--eval-workers", "0",
+            "--max-failures", "20"]
+
+
 TRIALS = [f"metaworld-button-press-{algo}-seed{seed}" for algo in ("preforl", "bc")
           for seed in range(3)]
 EXPERIMENT = "chaos"
@@ -300,6 +308,7 @@ class _Injector:
         self.driver, self.events, self.folder, self.rng = driver, events, folder, rng
         self.server, self.started = server, started
         self.faults: list[Fault] = []
+        self._restart: threading.Thread | None = None  # an outage's restart, under way
 
     def now(self) -> float:
         return time.time() - self.started
@@ -349,14 +358,17 @@ class _Injector:
         self.faults.append(Fault(kind, self.now(), phase, last["key"], last["step"]))
 
     def _phase_kill(self, kind: str, deadline: float) -> bool:
-        """SIGKILL a trial while it trains (after a report) or evaluates."""
-        delay = self.rng.uniform(0.05, 0.5) if kind == "train" else self.rng.uniform(0.2, 1.2)
+        """SIGKILL a trial while it trains (after a report) or evaluates, at a moment drawn
+        within the phase: a fraction of how long this sweep's phases of that kind have lasted
+        so far (they take 0.05-0.9 s on an idle 2-core machine, seconds on a busy one)."""
+        fraction = self.rng.uniform(0.1, 0.8)
         seen = len(self.events.all)
         while time.time() < deadline and self.driver.alive():
             self.events.poll()
             fresh = [e for e in self.events.all[seen:] if e["phase"] == kind
                      and (kind != "train" or e["step"] > 0)]
             seen = len(self.events.all)
+            delay = fraction * self._typical_length(kind)
             for event in fresh:
                 proc = self._mine(event["pid"])
                 if proc is None or time.time() - event["t"] > delay:
@@ -370,6 +382,16 @@ class _Injector:
                     return True  # else its phase ended as it was killed: try again
             time.sleep(0.02)
         return False
+
+    def _typical_length(self, phase: str) -> float:
+        """The median length of the phases ``phase`` seen so far (0.3 s before the first)."""
+        lengths, last = [], {}
+        for event in self.events.all:
+            before = last.get(event["pid"])
+            if before is not None and before["phase"] == phase:
+                lengths.append(event["t"] - before["t"])
+            last[event["pid"]] = event
+        return sorted(lengths)[len(lengths) // 2] if lengths else 0.3
 
     def _checkpoint_kill(self, kind: str, deadline: float) -> bool:
         where = self.rng.choice(["tmp", "persist"])
@@ -389,8 +411,10 @@ class _Injector:
             request.unlink(missing_ok=True)
 
     def _driver_kill(self, kind: str, deadline: float) -> bool:
-        """SIGKILL the driver and its Ray a moment after a report of this driver's trials."""
-        delay = self.rng.uniform(0.0, 8.0)
+        """SIGKILL the driver and its Ray a moment after a report of this driver's trials, then
+        ``--resume`` (once the tracking server answers: a driver that starts while it does not
+        exits 2, as it should, and an operator would wait)."""
+        delay = self.rng.uniform(0.0, 4.0)
         mine = set(self.driver.tree())
         while not any(e["phase"] == "reported" and e["pid"] in mine for e in self.events.poll()):
             if not self.wait(0.2) or time.time() > deadline:
@@ -401,51 +425,70 @@ class _Injector:
         self.driver.kill()
         detail = f"killed, resumed (start {self.driver.starts + 1})"
         time.sleep(self.rng.uniform(0.5, 3.0))
+        self.server_back()
         self.faults.append(Fault(kind, self.now(), detail))
         self.driver.start(resume=True)
         return True
 
     def _outage(self, kind: str, deadline: float) -> bool:
-        """The tracking server SIGKILLed, restarted seconds later; then the next fault waits
-        until the driver has sent what it queued meanwhile (it says so in its log), since its
-        queue lives in its memory (a driver killed with writes queued loses them)."""
-        if self.server is None or not self.wait(self.rng.uniform(1.0, 8.0)):
+        """The tracking server SIGKILLed and restarted on the same port and stores seconds
+        later, in the background: the next faults go on meanwhile."""
+        if self.server is None or not self.wait(self.rng.uniform(0.5, 4.0)):
             return False
-        down = self.rng.uniform(5.0, 12.0)
-        self.server.stop(signal.SIGKILL)
-        began = time.time()
-        time.sleep(down)
-        self.server.start()
-        self.faults.append(Fault(kind, self.now(), f"down {time.time() - began:.0f} s"))
-        time.sleep(1.0)
-        while self.driver.alive() and time.time() < deadline:
-            text = self.driver.log.read_text()
-            if text.count(_SERVER_BACK) >= text.count(_SERVER_DOWN):
-                break  # every outage the driver saw is over for it too
-            time.sleep(0.5)
+        self.server_back()
+        fault = Fault(kind, self.now(), "")
+        self.faults.append(fault)
+        self._restart_after(self.rng.uniform(4.0, 10.0), fault)
         return True
 
     def _driver_kill_in_outage(self, kind: str, deadline: float) -> bool:
         """Both at once (not one of ``KINDS``): the tracking server down, the driver SIGKILLed
         while it holds queued writes, the server back, then ``--resume``."""
-        if self.server is None or not self.wait(self.rng.uniform(1.0, 5.0)):
+        if self.server is None or not self.wait(self.rng.uniform(0.5, 4.0)):
             return False
+        self.server_back()
+        while not self._driver_sees_server():  # an earlier outage is over for the driver too
+            if not self.wait(0.2) or time.time() > deadline:
+                return False
         downs = self.driver.log.read_text().count(_SERVER_DOWN)
+        fault = Fault(kind, self.now(), "")
         self.server.stop(signal.SIGKILL)
         began = time.time()
-        while self.driver.log.read_text().count(_SERVER_DOWN) == downs:  # it queues
-            if not self.wait(0.2) or time.time() > deadline:
-                self.server.start()
-                return False
-        if not self.wait(self.rng.uniform(2.0, 8.0)):  # more reports queued meanwhile
-            self.server.start()
-            return False
-        self.driver.kill()
+        queued = True
+        while self.driver.log.read_text().count(_SERVER_DOWN) == downs:  # until it queues
+            if not self.wait(0.2) or time.time() > min(deadline, began + QUEUE_WAIT_S):
+                queued = False  # no write came: the sweep is at its end
+                break
+        if queued and self.wait(self.rng.uniform(1.0, 5.0)):  # more reports queued meanwhile
+            self.driver.kill()
+            fault.detail = f"driver killed {time.time() - began:.0f} s into the outage"
+            self.faults.append(fault)
         self.server.start()
-        self.faults.append(Fault(kind, self.now(), f"driver killed {time.time() - began:.0f} s "
-                                                   f"into the outage, resumed"))
-        self.driver.start(resume=True)
-        return True
+        if fault.detail:
+            self.driver.start(resume=True)
+        return bool(fault.detail)
+
+    def _driver_sees_server(self) -> bool:
+        """Whether the driver has seen every outage it noticed end (its log says so)."""
+        text = self.driver.log.read_text()
+        return text.count(_SERVER_BACK) >= text.count(_SERVER_DOWN)
+
+    def _restart_after(self, seconds: float, fault: Fault) -> None:
+        def outage() -> None:
+            began = time.time()
+            time.sleep(seconds)
+            self.server.start()
+            fault.detail = f"down {time.time() - began:.0f} s"
+
+        self.server.stop(signal.SIGKILL)
+        self._restart = threading.Thread(target=outage, daemon=True)
+        self._restart.start()
+
+    def server_back(self) -> None:
+        """Waits for an outage under way to end (the server restarted and answering)."""
+        if self._restart is not None:
+            self._restart.join()
+            self._restart = None
 
 
 _SERVER_DOWN = "does not answer; queueing writes"  # tracking/outbox.py's warnings
@@ -453,10 +496,11 @@ _SERVER_BACK = "the queued writes are logged"
 
 
 def run_sweep(workdir: Path, datasets: Path, *, faults: list[str] | tuple[str, ...] = (),
-              seed: int = 0, timeout: float = 1200) -> SweepRun:
-    """Runs the sweep in ``workdir`` to its end: with ``faults`` (kinds, injected in this order)
-    a chaos sweep logging to an ``mlflow server`` (left running for ``compare``: ``close()``
-    stops it), without them plain ``sweeps/run.py`` on a sqlite store."""
+              seed: int = 0, steps: int = SHORT_STEPS, timeout: float = 1200) -> SweepRun:
+    """Runs the sweep (``sweep_options(steps)``) in ``workdir`` to its end: with ``faults``
+    (kinds, injected in this order) a chaos sweep logging to an ``mlflow server`` (left
+    running for ``compare``: ``close()`` stops it), without them plain ``sweeps/run.py`` on a
+    sqlite store."""
     from tests.servers import MlflowServer
 
     workdir.mkdir(parents=True, exist_ok=True)
@@ -478,17 +522,21 @@ def run_sweep(workdir: Path, datasets: Path, *, faults: list[str] | tuple[str, .
     else:
         run.uri = f"sqlite:///{workdir}/mlflow.db"
         head = [sys.executable, "sweeps/run.py"]
-    driver = _Driver([*head, *SWEEP, "--storage", str(storage), "--tracking-uri", run.uri,
-                      "--experiment", EXPERIMENT], env, workdir / "driver.log")
+    driver = _Driver([*head, *sweep_options(steps), "--storage", str(storage),
+                      "--tracking-uri", run.uri, "--experiment", EXPERIMENT], env,
+                     workdir / "driver.log")
     started = time.time()
     try:
         driver.start()
         if faults:
             injector = _Injector(driver, _Events(events_dir / "events.jsonl"), events_dir,
                                  random.Random(seed), run.server, started)
-            for kind in faults:
-                if not injector.run(kind):
-                    run.missed.append(kind)
+            try:
+                for kind in faults:
+                    if not injector.run(kind):
+                        run.missed.append(kind)
+            finally:
+                injector.server_back()
             run.faults = injector.faults
         assert driver.process is not None
         driver.process.wait(timeout=max(1.0, timeout - (time.time() - started)))

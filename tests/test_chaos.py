@@ -23,12 +23,11 @@ def load() -> str:
     return "load average {:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
 
 
-@pytest.fixture(scope="module")
-def undisturbed(tmp_path_factory):
-    """The sweep without faults (plain ``sweeps/run.py``, sqlite), once per module."""
-    root = tmp_path_factory.mktemp("undisturbed")
-    print(f"\n[chaos] undisturbed sweep starts ({load()})")
-    run = chaos.run_sweep(root / "sweep", root / "datasets")
+def undisturbed_sweep(tmp_path_factory, steps):
+    """The sweep without faults (plain ``sweeps/run.py``, sqlite)."""
+    root = tmp_path_factory.mktemp(f"undisturbed{steps}")
+    print(f"\n[chaos] undisturbed sweep, {steps} steps a trial, starts ({load()})")
+    run = chaos.run_sweep(root / "sweep", root / "datasets", steps=steps)
     print(f"[chaos] undisturbed sweep: {run.seconds:.0f} s ({load()})")
     try:
         yield run
@@ -36,10 +35,21 @@ def undisturbed(tmp_path_factory):
         run.close()
 
 
-def chaos_sweep(undisturbed, tmp_path, faults, seed, datasets=None, allow_missed=False):
+@pytest.fixture(scope="module")
+def undisturbed(tmp_path_factory):
+    yield from undisturbed_sweep(tmp_path_factory, chaos.SHORT_STEPS)
+
+
+@pytest.fixture(scope="module")
+def undisturbed_long(tmp_path_factory):
+    yield from undisturbed_sweep(tmp_path_factory, chaos.LONG_STEPS)
+
+
+def chaos_sweep(undisturbed, tmp_path, faults, seed, datasets=None, allow_missed=False,
+                steps=chaos.SHORT_STEPS):
     """One chaos sweep, checked against the undisturbed one; returns it and its comparison."""
     run = chaos.run_sweep(tmp_path / "sweep", datasets or undisturbed.datasets, faults=faults,
-                          seed=seed)
+                          seed=seed, steps=steps)
     try:
         result = chaos.compare(undisturbed, run, tmp_path / "records")
         left = chaos.leftovers(run)
@@ -67,7 +77,7 @@ LONG = {11: "driver-in-outage", 12: "train", 13: "driver-in-outage", 14: "eval"}
 
 @pytest.mark.slow
 def test_many_faults_at_random_moments_leave_the_record_of_the_undisturbed_sweep(
-        undisturbed, tmp_path):
+        undisturbed_long, tmp_path):
     """Four chaos sweeps, each with a fault of every kind and one more (a driver killed during
     an outage: its queued writes are lost, the resumed sweep logs them from Ray's storage), in
     an order and at moments drawn from its seed, each on a datasets folder of its own (the
@@ -78,9 +88,9 @@ def test_many_faults_at_random_moments_leave_the_record_of_the_undisturbed_sweep
         faults = [*chaos.KINDS, extra]
         random.Random(seed).shuffle(faults)
         folder = tmp_path / f"seed{seed}"
-        run, result = chaos_sweep(undisturbed, folder, faults, seed, folder / "datasets",
-                                  allow_missed=True)
+        run, result = chaos_sweep(undisturbed_long, folder, faults, seed, folder / "datasets",
+                                  allow_missed=True, steps=chaos.LONG_STEPS)
         runs.append((run, result))
-    print(f"\n[chaos] long form\n{chaos.figures(undisturbed, runs)}")
+    print(f"\n[chaos] long form\n{chaos.figures(undisturbed_long, runs)}")
     hits = sum((run.counts() for run, _ in runs), start=Counter())
     assert all(hits[kind] >= 2 for kind in (*chaos.KINDS, "driver-in-outage")), hits
