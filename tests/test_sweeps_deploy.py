@@ -12,8 +12,9 @@ import time
 
 import pytest
 
+from tests.conftest import sweep_runs
 from tests.servers import ROOT, RayCluster, mlflow_server, stop_process_tree, wait_until  # noqa: F401
-from tests.test_sweeps import TINY, children
+from tests.test_sweeps import TINY
 
 
 @pytest.fixture
@@ -82,7 +83,7 @@ def all_reports(tmp_path) -> list[dict]:
 def assert_runs_hold_every_reported_metric(uri, tmp_path, trials=2):
     """Every trial's run is FINISHED, holds each metric point its reports carried (same step,
     same value, nothing extra) and its checkpoint."""
-    client, kids = children(uri, "deploy")
+    client, _, kids = sweep_runs(uri, "deploy")
     assert len(kids) == trials and all(r.info.status == "FINISHED" for r in kids)
     for run in kids:
         expected = {(key, point["step"], value) for report in reports(tmp_path, run.info.run_name)
