@@ -103,17 +103,17 @@ def sweep_runs(uri, experiment):
     return client, parents[0], kids
 
 
-def start_and_stop(argv, env, ready, stop=signal.SIGKILL, wait_s=400):
+def start_and_stop(argv, env, folder, pattern, stop=signal.SIGKILL, wait_s=400):
     """Starts a sweep driver (``argv``, in the repository root, in its own session), waits up to
-    ``wait_s`` for a file matching the glob ``ready`` (a ``Path``: folder / pattern), then stops
-    it: Ctrl-C first when ``stop`` is SIGINT (Tune saves its state and stops), then SIGKILL of
-    its whole session (the driver and its local Ray)."""
+    ``wait_s`` for a file matching the glob ``pattern`` under ``folder``, then stops it: Ctrl-C
+    first when ``stop`` is SIGINT (Tune saves its state and stops), then SIGKILL of its whole
+    session (the driver and its local Ray)."""
     driver = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + wait_s
-    while time.time() < deadline and not list(ready.parent.glob(ready.name)):
-        time.sleep(1)
-    assert list(ready.parent.glob(ready.name)), f"nothing matched {ready} in {wait_s} s"
+    while time.time() < deadline and not list(folder.glob(pattern)) and driver.poll() is None:
+        time.sleep(0.2)
+    assert list(folder.glob(pattern)), f"nothing matched {folder / pattern} in {wait_s} s"
     if stop == signal.SIGINT:
         driver.send_signal(signal.SIGINT)
         driver.wait(timeout=120)

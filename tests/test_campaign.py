@@ -105,10 +105,12 @@ def test_a_killed_campaign_resumes_with_one_finished_run_per_trial(tmp_path):
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     env = {**os.environ, "MINARI_DATASETS_PATH": str(tmp_path / "datasets"),
            "PYTHONPATH": str(ROOT)}
-    path = write_campaign(tmp_path, TINY)
+    # the second sweep's trials run 20 evaluation points, so the kill lands inside it
+    head, _, tail = TINY.rpartition(TINY_SET)
+    path = write_campaign(tmp_path, head + TINY_SET.replace("steps = 30", "steps = 300") + tail)
     argv = [sys.executable, "sweeps/run.py", "--campaign", str(path), "--num-cpus", "2",
             "--storage", str(tmp_path / "ray"), "--tracking-uri", uri]
-    start_and_stop(argv, env, tmp_path / "ray" / "tiny-second" / "*" / "checkpoint_000000")
+    start_and_stop(argv, env, tmp_path / "ray" / "tiny-second", "*/checkpoint_000000")
     again = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
     assert again.returncode == 2 and "pass --resume" in again.stderr
     resumed = subprocess.run([*argv, "--resume"], cwd=ROOT, env=env, capture_output=True,

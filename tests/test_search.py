@@ -443,7 +443,7 @@ def test_a_killed_search_resumes_with_its_searcher_and_one_run_per_member(tmp_pa
     argv = [sys.executable, "sweeps/run.py", *options, "--num-cpus", "2", "--storage",
             str(tmp_path / "ray"), "--tracking-uri", uri, "--experiment", "kill"]
     state = tmp_path / "ray" / "kill"
-    start_and_stop(argv, env, state / "*" / "checkpoint_000001", stop)
+    start_and_stop(argv, env, state, "*/checkpoint_000001", stop)
     resumed = subprocess.run([*argv, "--resume"], cwd=ROOT, env=env, capture_output=True,
                              text=True, timeout=900)
     assert resumed.returncode == 0, resumed.stderr[-3000:]

@@ -364,7 +364,7 @@ def test_killed_sweep_resumes_with_one_run_per_trial(tmp_path, stop):
     argv = [sys.executable, "sweeps/run.py", *LOCAL, "--set", "steps=60", "--algos",
             "preforl,bc", "--seeds", "2", "--storage", str(tmp_path / "ray"),
             "--tracking-uri", uri, "--experiment", "kill"]
-    start_and_stop(argv, env, tmp_path / "ray" / "kill" / "*" / "checkpoint_000001", stop, 300)
+    start_and_stop(argv, env, tmp_path / "ray" / "kill", "*/checkpoint_000001", stop, 300)
     resumed = subprocess.run([*argv, "--resume"], cwd=ROOT, env=env, capture_output=True,
                              text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
