@@ -49,6 +49,10 @@ if TYPE_CHECKING:
     from ray.tune.stopper import Stopper
 
 
+# Attributes a sweep's pickled callback may lack (added after it was saved), with their defaults.
+CALLBACK_DEFAULTS: dict[str, Any] = {"description": "", "outage_timeout": 600.0}
+
+
 class MlflowSweepCallback(tune.Callback):
     def __init__(self, tracking_uri: str, experiment: str, sweep: str,
                  sweep_params: dict[str, Any], outage_timeout: float = 600.0,
@@ -67,6 +71,11 @@ class MlflowSweepCallback(tune.Callback):
     def __getstate__(self) -> dict[str, Any]:  # Tune pickles callbacks with the experiment
         return {**self.__dict__, "_runs": {}, "_parent": None,
                 "_outbox": Outbox(self.tracking_uri)}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """``--resume`` unpickles the callback Tune saved when the sweep started, possibly by an
+        older version of this class: attributes added since take their defaults."""
+        self.__dict__.update({**CALLBACK_DEFAULTS, **state})
 
     @property
     def parent(self) -> MlflowLogger:

@@ -132,6 +132,28 @@ class FakeTrial:
         return self.config["spec"]["key"]
 
 
+def test_a_callback_pickled_by_an_older_version_resumes_with_the_new_attributes(tmp_path):
+    """``--resume`` unpickles the callback Tune saved at the sweep's start: one saved before
+    ``description`` existed (as campaign cpu's first sweep was) still logs, with the default."""
+    import pickle
+
+    from sweeps.mlflow_callback import MlflowSweepCallback
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    saved = MlflowSweepCallback(uri, "old", "old", {"suite": "metaworld"}, description="x")
+    state = saved.__getstate__()
+    del state["description"], state["outage_timeout"]  # what an older version pickled
+    old = object.__new__(MlflowSweepCallback)
+    old.__dict__.update(state)
+    restored = pickle.loads(pickle.dumps(old))
+    assert restored.description == "" and restored.outage_timeout == 600.0
+    spec = expand_trials(get_suite("metaworld"), tasks=["button-press"], algos=["bc"], seeds=1,
+                         profile="quick", ablation="none", overrides={}, grids={})[0]
+    restored._log_result(FakeTrial(spec), {"history": [{"step": 5, "train/loss": 0.5}]}, 1000)
+    _, parent, kids = sweep_runs(uri, "old")
+    assert parent.data.params["suite"] == "metaworld" and len(kids) == 1
+
+
 def test_a_replayed_report_adds_no_metric_points(tmp_path, caplog):
     """After a killed driver, a resumed trial reports steps its run already holds again (Tune's
     state is older than the MLflow record): one point per metric and step stays."""
