@@ -48,8 +48,8 @@ from sweeps.space import (  # noqa: E402
 from tracking.mlflow_logger import DEFAULT_TRACKING_URI, make_client  # noqa: E402
 from tracking.ui import ui_lines  # noqa: E402
 
-__all__ = ["SweepPlan", "main", "parser", "plan_sweep", "run_campaign", "run_sweep",
-           "tune_state_saved"]
+__all__ = ["INTERRUPTED", "SweepPlan", "main", "parser", "plan_sweep", "run_campaign",
+           "run_sweep", "tune_state_saved", "unfinished"]
 
 
 def main(argv: list[str] | None = None, trainable: Any = None) -> int:
@@ -174,6 +174,9 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
         code = _tune(sweep_args, plan, storage, _folder(reports / sweep.experiment,
                                                         "--report-dir"), tracking_uri, trainable,
                      campaign=(campaign.name, campaign.experiments, report_dir))
+        if code == INTERRUPTED:  # Ctrl-C stops the campaign, not just its sweep
+            print(f"{heading}: stopped; continue the campaign with --resume", flush=True)
+            return code
         if code == 0:
             state.mark_finished(sweep.experiment)
         status = max(status, code)
@@ -283,7 +286,21 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
         print(f"FAILED {spec.key}: {str(error).strip().splitlines()[-1]}", file=sys.stderr)
     print(f"\n{ui_lines(tracking_uri, [experiment])}\nRay results: {storage / experiment}")
     write_report(tracking_uri, [experiment], report_dir)
+    stopped = unfinished(rows, plan.suite)
+    if stopped:  # Ctrl-C: Tune saved its state and returned before these trials ended
+        print(f"sweep {experiment} stopped with {len(stopped)} of {len(rows)} trials unfinished; "
+              f"continue it with --resume", file=sys.stderr)
+        return INTERRUPTED
     return 1 if failed else 0
+
+
+INTERRUPTED = 130  # a sweep stopped before every trial ended (the shell's code for Ctrl-C)
+
+
+def unfinished(rows: list[tuple[TrialSpec, dict[str, Any], Any]], suite: Suite) -> list[str]:
+    """The trials (keys) that neither failed nor reported their last step."""
+    return [spec.key for spec, metrics, error in rows if error is None
+            and int(metrics.get("step", 0) or 0) < spec.config(suite).steps]
 
 
 def tune_state_saved(folder: Path) -> bool:

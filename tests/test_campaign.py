@@ -130,3 +130,19 @@ def test_a_killed_campaign_resumes_with_one_finished_run_per_trial(tmp_path):
                                      "metaworld-button-press-preforl-sigma=0.05-seed0"]}
     report = (tmp_path / "reports" / "tiny" / "report.md").read_text()
     assert "tiny-first" in report and "tiny-second" in report
+
+
+def test_a_sweep_stopped_before_its_trials_ended_is_not_finished():
+    """What ``_tune`` reads after Ctrl-C: trials that neither failed nor reached their last
+    step are unfinished, so the sweep returns INTERRUPTED and its campaign stops there instead
+    of marking it finished and starting the next sweep (campaign cpu did, before)."""
+    from preforl.suites import get_suite
+    from sweeps.run import INTERRUPTED, unfinished
+    from sweeps.space import expand_trials
+
+    suite = get_suite("metaworld")
+    a, b, c = expand_trials(suite, tasks=["button-press"], algos=["bc"], seeds=3,
+                            profile="quick", ablation="none", overrides={"steps": 30}, grids={})
+    rows = [(a, {"step": 30}, None), (b, {"step": 15}, None), (c, {"step": 15}, "crashed")]
+    assert unfinished(rows, suite) == [b.key]
+    assert unfinished(rows[:1], suite) == [] and INTERRUPTED == 130
