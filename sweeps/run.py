@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,8 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from preforl.algorithms import ALGORITHMS  # noqa: E402
 from preforl.catalog import PROFILES, SUITES  # noqa: E402
 from preforl.config import at_least, parse_assignments  # noqa: E402
-from preforl.data.minari_store import datasets_root  # noqa: E402
-from preforl.errors import ConfigError, DatasetError, PreforlError  # noqa: E402
+from preforl.errors import ConfigError, PreforlError  # noqa: E402
 from preforl.suites import Suite, get_suite  # noqa: E402
 from sweeps.describe import (  # noqa: E402
     TABLE_METRICS,
@@ -30,6 +28,14 @@ from sweeps.describe import (  # noqa: E402
     sweep_callback,
     table_parameters,
     write_report,
+)
+from sweeps.outcome import INTERRUPTED, sweep_exit_code  # noqa: E402
+from sweeps.preflight import (  # noqa: E402
+    check_datasets,
+    checked_tracking_uri,
+    ray_address,
+    start_ray,
+    writable_folder,
 )
 from sweeps.search import (  # noqa: E402
     add_search_arguments,
@@ -45,11 +51,11 @@ from sweeps.space import (  # noqa: E402
     expand_trials,
     parse_grids,
 )
-from tracking.mlflow_logger import DEFAULT_TRACKING_URI, make_client  # noqa: E402
+from tracking.mlflow_logger import DEFAULT_TRACKING_URI  # noqa: E402
 from tracking.ui import ui_lines  # noqa: E402
 
-__all__ = ["INTERRUPTED", "SweepPlan", "main", "parser", "plan_sweep", "run_campaign",
-           "run_sweep", "tune_state_saved", "unfinished"]
+__all__ = ["SweepPlan", "main", "parser", "plan_sweep", "run_campaign",
+           "run_sweep", "tune_state_saved"]
 
 
 def main(argv: list[str] | None = None, trainable: Any = None) -> int:
@@ -104,10 +110,10 @@ def run_sweep(args: argparse.Namespace, trainable: Any = None) -> int:
     plan = plan_sweep(args)
     if args.dry_run:
         return _dry_run(args, [plan])
-    address = _address(args)
+    address = ray_address(args)
     if not address:  # a local Ray's trials read this machine's datasets (a cluster's nodes: theirs)
-        _check_datasets([plan])
-    storage = _folder(args.storage or "runs/ray", "--storage")
+        check_datasets([(plan.suite, plan.tasks)])
+    storage = writable_folder(args.storage or "runs/ray", "--storage")
     state = storage / plan.experiment
     if args.resume and not state.exists():
         raise PreforlError(f"nothing to resume: no sweep {plan.experiment!r} in {storage}; drop "
@@ -115,10 +121,10 @@ def run_sweep(args: argparse.Namespace, trainable: Any = None) -> int:
     if not args.resume and state.exists():
         raise PreforlError(f"sweep {plan.experiment!r} already exists in {storage}; pass --resume "
                            f"to continue it, or --experiment NEW to start another")
-    report_dir = _folder(args.report_dir or storage.parent / "reports" / plan.experiment,
-                         "--report-dir")  # checked now, written at the end
-    tracking_uri = _tracking_uri(args)
-    _start_ray(address, args.num_cpus)
+    report_dir = writable_folder(  # checked now, written at the end
+        args.report_dir or storage.parent / "reports" / plan.experiment, "--report-dir")
+    tracking_uri = checked_tracking_uri(args)
+    start_ray(address, args.num_cpus)
     return _tune(args, plan, storage, report_dir, tracking_uri, trainable)
 
 
@@ -145,10 +151,10 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
         runs.append((sweep, sweep_args, plan))
     if args.dry_run:
         return _dry_run(args, [plan for _, _, plan in runs], campaign=campaign.name)
-    address = _address(args)
+    address = ray_address(args)
     if not address:
-        _check_datasets([plan for _, _, plan in runs])
-    storage = _folder(args.storage or "runs/ray", "--storage")
+        check_datasets((plan.suite, plan.tasks) for _, _, plan in runs)
+    storage = writable_folder(args.storage or "runs/ray", "--storage")
     state = CampaignState(storage, campaign.name)
     started = state.exists or any((storage / s.experiment).exists() for s in campaign.sweeps)
     if args.resume and not started:
@@ -158,9 +164,9 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
         raise PreforlError(f"campaign {campaign.name!r} has already started in {storage}; pass "
                            f"--resume to continue it")
     reports = storage.parent / "reports"
-    report_dir = _folder(args.report_dir or reports / campaign.name, "--report-dir")
-    tracking_uri = _tracking_uri(args)
-    _start_ray(address, args.num_cpus)
+    report_dir = writable_folder(args.report_dir or reports / campaign.name, "--report-dir")
+    tracking_uri = checked_tracking_uri(args)
+    start_ray(address, args.num_cpus)
     status = 0
     finished = state.finished()
     for number, (sweep, sweep_args, plan) in enumerate(runs, 1):
@@ -171,8 +177,8 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
         sweep_args.resume = (storage / sweep.experiment).exists()
         print(f"{heading} ({len(plan.trials)} trials{', resumed' if sweep_args.resume else ''})",
               flush=True)
-        code = _tune(sweep_args, plan, storage, _folder(reports / sweep.experiment,
-                                                        "--report-dir"), tracking_uri, trainable,
+        sweep_reports = writable_folder(reports / sweep.experiment, "--report-dir")
+        code = _tune(sweep_args, plan, storage, sweep_reports, tracking_uri, trainable,
                      campaign=(campaign.name, campaign.experiments, report_dir))
         if code == INTERRUPTED:  # Ctrl-C stops the campaign, not just its sweep
             print(f"{heading}: stopped; continue the campaign with --resume", flush=True)
@@ -184,17 +190,6 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
                           heading=f"campaign {campaign.name}'s experiments"))
     write_report(tracking_uri, campaign.experiments, report_dir)
     return status
-
-
-def _address(args: argparse.Namespace) -> str | None:
-    return args.address or os.environ.get("RAY_ADDRESS")
-
-
-def _tracking_uri(args: argparse.Namespace) -> str:
-    """The MLflow URI, checked now: an unusable one fails before Ray starts."""
-    uri: str = args.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI", DEFAULT_TRACKING_URI)
-    make_client(uri).search_experiments(max_results=1)
-    return uri
 
 
 def _dry_run(args: argparse.Namespace, plans: list[SweepPlan], campaign: str | None = None
@@ -281,26 +276,10 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
         if spec is not None:
             rows.append((spec, result.metrics or {}, result.error))
     print(format_table(rows))
-    failed = [(spec, error) for spec, _, error in rows if error is not None]
-    for spec, error in failed:
-        print(f"FAILED {spec.key}: {str(error).strip().splitlines()[-1]}", file=sys.stderr)
     print(f"\n{ui_lines(tracking_uri, [experiment])}\nRay results: {storage / experiment}")
     write_report(tracking_uri, [experiment], report_dir)
-    stopped = unfinished(rows, plan.suite)
-    if stopped:  # Ctrl-C: Tune saved its state and returned before these trials ended
-        print(f"sweep {experiment} stopped with {len(stopped)} of {len(rows)} trials unfinished; "
-              f"continue it with --resume", file=sys.stderr)
-        return INTERRUPTED
-    return 1 if failed else 0
-
-
-INTERRUPTED = 130  # a sweep stopped before every trial ended (the shell's code for Ctrl-C)
-
-
-def unfinished(rows: list[tuple[TrialSpec, dict[str, Any], Any]], suite: Suite) -> list[str]:
-    """The trials (keys) that neither failed nor reported their last step."""
-    return [spec.key for spec, metrics, error in rows if error is None
-            and int(metrics.get("step", 0) or 0) < spec.config(suite).steps]
+    return sweep_exit_code(storage / experiment,
+                           [(spec.key, error) for spec, _, error in rows if error is not None])
 
 
 def tune_state_saved(folder: Path) -> bool:
@@ -309,57 +288,6 @@ def tune_state_saved(folder: Path) -> bool:
     restore (it keeps no search space there: the restored trials have no config), so
     ``--resume`` starts such a sweep anew in the same folder; MLflow finds its runs again."""
     return any(folder.glob("experiment_state-*.json"))
-
-
-def _check_datasets(plans: list[SweepPlan]) -> None:
-    """Every published dataset the trials read is on disk, or one message with the commands."""
-    missing = sorted({did for plan in plans for task in plan.tasks
-                      for did in plan.suite.missing_datasets(task)})
-    if missing:
-        commands = " && ".join(f"minari download {did}" for did in missing)
-        raise DatasetError(
-            f"{len(missing)} Minari dataset(s) of this sweep are not on disk (datasets folder "
-            f"{datasets_root()}, set by MINARI_DATASETS_PATH): {', '.join(missing)}. Fetch "
-            f"them with: {commands}")
-
-
-def _folder(path: str | Path, option: str) -> Path:
-    """``path`` made if missing, or a message naming ``option`` when it cannot be."""
-    folder = Path(path).expanduser().resolve()
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise PreforlError(f"cannot create {option} {folder} ({error.strerror}); pass a "
-                           f"writable folder") from None
-    return folder
-
-
-def _start_ray(address: str | None, num_cpus: int | None) -> None:
-    import ray
-
-    if ray.is_initialized():
-        return
-    try:
-        if address:
-            _check_reachable(address)
-            ray.init(address=address, log_to_driver=True)
-        else:
-            ray.init(num_cpus=num_cpus, include_dashboard=False)
-    except (ConnectionError, RuntimeError, ValueError) as error:
-        raise PreforlError(f"cannot connect to the Ray cluster at {address!r} ({error}); check "
-                           f"--address/RAY_ADDRESS (ray status shows a running cluster's "
-                           f"address) or omit it to start a local Ray") from None
-
-
-def _check_reachable(address: str) -> None:
-    """Fails in seconds on a HOST:PORT nobody listens on (ray.init would wait for minutes)."""
-    host, sep, port = address.removeprefix("ray://").rpartition(":")
-    if address == "auto" or not sep or not port.isdigit():
-        return
-    try:
-        socket.create_connection((host, int(port)), timeout=5).close()
-    except OSError as error:
-        raise ConnectionError(f"nothing listens at {host}:{port}: {error.strerror or error}") from None
 
 
 def _gpus(text: str) -> float:

@@ -1,15 +1,9 @@
 """Searches beyond grids, planned and validated before Ray starts.
 
-``--search random|optuna`` with one ``--space NAME=DIST`` per searched hyperparameter:
-
-    uniform:LO:HI      a float, uniform in [LO, HI]
-    loguniform:LO:HI   a float, uniform in log space (0 < LO)
-    int:LO:HI          an integer in [LO, HI], both included
-    choice:A,B,C       one of the values (``hidden`` separates settings with ``;``:
-                       ``hidden=choice:256,256;1024,1024``)
-
-Values are typed and checked like ``--set``: both bounds, the middle of a range and every
-choice must make a valid config, so a bad space fails here with one line, not in a trial.
+``--search random|optuna`` with one ``--space NAME=DIST`` per searched hyperparameter (the
+syntax: ``sweeps/search_space.py``). Values are typed and checked like ``--set``: both bounds,
+the middle of a range and every choice must make a valid config, so a bad space fails here
+with one line, not in a trial.
 
 A search trial is one *configuration* (a point of the space), trained on every task and seed
 of the sweep (``GroupSpec.members``: ``--tasks`` x ``--seeds`` runs) in turn inside the trial
@@ -34,151 +28,25 @@ import hashlib
 import importlib.util
 import itertools
 import json
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from preforl.config import TrainConfig, at_least, field_names, parse_assignments, parse_value
+from preforl.config import at_least, parse_assignments
 from preforl.errors import ConfigError
 from preforl.suites import Suite
+from sweeps.search_space import Dist, coerce, parse_space
 from sweeps.space import TrialSpec, show_value
 from tracking.objective import STATISTICS
 
-__all__ = ["KINDS", "SCHEDULERS", "SEARCHES", "SEARCH_ABLATION", "Dist", "GroupSpec",
-           "SearchPlan", "add_search_arguments", "check_grid_arguments", "parse_space", "planned_runs",
-           "plan_search"]
+__all__ = ["SCHEDULERS", "SEARCHES", "SEARCH_ABLATION", "GroupSpec", "SearchPlan",
+           "add_search_arguments", "check_grid_arguments", "planned_runs", "plan_search"]
 
 SEARCHES = ("grid", "random", "optuna")
 SCHEDULERS = ("none", "asha")
-KINDS = ("uniform", "loguniform", "int", "choice")
 SEARCH_ABLATION = "search"  # the ablation tag of a search's runs: never in the paper's tables
 DEFAULT_SAMPLES = 10
 # What a trial's budget and schedule are: the same for every configuration, so not searched.
 _SCHEDULE = ("steps", "eval_every", "eval_episodes", "log_every", "checkpoint_every")
-
-
-@dataclass(frozen=True)
-class Dist:
-    """One searched hyperparameter's distribution; ``choices`` holds the values' text."""
-
-    name: str
-    kind: str
-    low: float = 0.0
-    high: float = 0.0
-    choices: tuple[str, ...] = ()
-
-    @property
-    def text(self) -> str:
-        if self.kind == "choice":
-            return f"{self.name}=choice:{(';' if self.name == 'hidden' else ',').join(self.choices)}"
-        return f"{self.name}={self.kind}:{_number(self.low)}:{_number(self.high)}"
-
-    def probes(self) -> list[Any]:
-        """Values that must all make a valid config: the bounds and the middle, or every
-        choice."""
-        if self.kind == "choice":
-            return list(self.choices)
-        if self.kind == "int":
-            return [int(self.low), int(self.high), int((self.low + self.high) // 2)]
-        middle = (math.sqrt(self.low * self.high) if self.kind == "loguniform"
-                  else (self.low + self.high) / 2)
-        return [self.low, self.high, middle]
-
-    def contains(self, value: Any) -> bool:
-        """Whether a value in the searcher's form (a number, or a choice's text) is in it."""
-        if self.kind == "choice":
-            return value in self.choices
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            return False
-        if self.kind == "int" and not float(value).is_integer():
-            return False
-        return self.low <= value <= self.high
-
-    def point(self, typed: Any) -> Any:
-        """A typed config value in the searcher's form (a choice's text), or None outside."""
-        if self.kind == "choice":
-            return next((c for c in self.choices if parse_value(self.name, c) == typed), None)
-        if isinstance(typed, bool) or not isinstance(typed, int | float):
-            return None
-        value = int(typed) if self.kind == "int" else float(typed)
-        return value if self.contains(value) else None
-
-
-def _number(value: float) -> str:
-    return str(int(value)) if float(value).is_integer() and abs(value) < 1e15 else repr(value)
-
-
-def parse_space(items: list[str]) -> dict[str, Dist]:
-    """``--space NAME=DIST`` items -> {name: Dist}; names and syntax checked here, values
-    against the config in ``plan_search``."""
-    space: dict[str, Dist] = {}
-    valid = field_names()
-    for item in items:
-        name, sep, spec = item.partition("=")
-        name = name.strip()
-        kind, colon, rest = spec.partition(":")
-        kind = kind.strip()
-        usage = (f"--space {item}: expected NAME=uniform:LO:HI, loguniform:LO:HI, int:LO:HI or "
-                 f"choice:A,B,...")
-        if not sep or not name or not colon or not rest:
-            raise ConfigError(usage)
-        if name not in valid:
-            raise ConfigError(f"--space {item}: unknown hyperparameter {name}; valid names: "
-                              f"{', '.join(valid)}")
-        if name in space:
-            raise ConfigError(f"--space {item}: {name} is given twice")
-        default = getattr(TrainConfig(), name)
-        if kind == "choice":
-            choices = tuple(c.strip() for c in rest.split(";" if name == "hidden" else ","))
-            if len(choices) < 2 or not all(choices):
-                raise ConfigError(f"--space {item}: choice needs two or more values, e.g. "
-                                  f"{name}=choice:A,B")
-            typed = [parse_value(name, c) for c in choices]  # a ConfigError names the value
-            if len(set(typed)) < len(typed):
-                raise ConfigError(f"--space {item}: a value is listed twice")
-            space[name] = Dist(name, kind, choices=choices)
-            continue
-        if kind not in KINDS:
-            raise ConfigError(f"--space {item}: unknown distribution {kind!r}; valid: "
-                              f"{', '.join(KINDS)}")
-        bounds = rest.split(":")
-        if len(bounds) != 2:
-            raise ConfigError(usage)
-        numeric = isinstance(default, int | float) and not isinstance(default, bool)
-        if not numeric:
-            raise ConfigError(f"--space {item}: {name} is a {type(default).__name__}, not a "
-                              f"number; search it with {name}=choice:A,B")
-        try:
-            low, high = ((int(b) for b in bounds) if kind == "int" else
-                         (float(b) for b in bounds))
-        except ValueError:
-            raise ConfigError(f"--space {item}: {kind} bounds must be "
-                              f"{'whole numbers' if kind == 'int' else 'numbers'}, got "
-                              f"{bounds[0]!r} and {bounds[1]!r}") from None
-        if kind in ("uniform", "loguniform") and isinstance(default, int) and name != "ratio":
-            raise ConfigError(f"--space {item}: {name} is a whole number; use "
-                              f"{name}=int:LO:HI or choice")
-        if not (math.isfinite(low) and math.isfinite(high)) or not low < high:
-            raise ConfigError(f"--space {item}: needs LO < HI, both finite, got {bounds[0]} and "
-                              f"{bounds[1]}")
-        if kind == "loguniform" and low <= 0:
-            raise ConfigError(f"--space {item}: loguniform needs 0 < LO, got {bounds[0]}")
-        space[name] = Dist(name, kind, float(low), float(high))
-    return space
-
-
-def _coerce(name: str, value: Any) -> Any:
-    """A searcher's value (a number, or a choice's text) as the config field's type."""
-    if isinstance(value, str):
-        return parse_value(name, value)
-    default = getattr(TrainConfig(), name)
-    if isinstance(default, bool):
-        return bool(value)
-    if isinstance(default, int):
-        return int(value)
-    if isinstance(default, float):
-        return float(value)
-    return value
 
 
 @dataclass(frozen=True)
@@ -207,7 +75,7 @@ class GroupSpec:
         return {name: config[name] for name in self.searched}
 
     def typed(self, params: dict[str, Any]) -> dict[str, Any]:
-        return {name: _coerce(name, params[name]) for name in self.searched}
+        return {name: coerce(name, params[name]) for name in self.searched}
 
     def digest(self, params: dict[str, Any]) -> str:
         exact = {name: repr(value) for name, value in self.typed(params).items()}

@@ -107,7 +107,8 @@ def start_and_stop(argv, env, folder, pattern, stop=signal.SIGKILL, wait_s=400):
     """Starts a sweep driver (``argv``, in the repository root, in its own session), waits up to
     ``wait_s`` for a file matching the glob ``pattern`` under ``folder``, then stops it: Ctrl-C
     first when ``stop`` is SIGINT (Tune saves its state and stops), then SIGKILL of its whole
-    session (the driver and its local Ray)."""
+    session (the driver and its local Ray). Returns the driver's exit code (negative: the
+    signal that ended it)."""
     driver = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + wait_s
@@ -117,6 +118,7 @@ def start_and_stop(argv, env, folder, pattern, stop=signal.SIGKILL, wait_s=400):
     if stop == signal.SIGINT:
         driver.send_signal(signal.SIGINT)
         driver.wait(timeout=120)
+    code = driver.poll()
     with contextlib.suppress(ProcessLookupError):
         os.killpg(driver.pid, signal.SIGKILL)
-    driver.wait()
+    return driver.wait() if code is None else code

@@ -2,8 +2,11 @@
 and estimated by --dry-run without starting anything."""
 
 import os
+import re
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -132,17 +135,49 @@ def test_a_killed_campaign_resumes_with_one_finished_run_per_trial(tmp_path):
     assert "tiny-first" in report and "tiny-second" in report
 
 
-def test_a_sweep_stopped_before_its_trials_ended_is_not_finished():
-    """What ``_tune`` reads after Ctrl-C: trials that neither failed nor reached their last
-    step are unfinished, so the sweep returns INTERRUPTED and its campaign stops there instead
-    of marking it finished and starting the next sweep (campaign cpu did, before)."""
-    from preforl.suites import get_suite
-    from sweeps.run import INTERRUPTED, unfinished
-    from sweeps.space import expand_trials
+def _stops_its_driver(config):
+    """With a driver to stop, trial 0 reports, then signals it as Ctrl-C would (SIGUSR1: Tune's
+    same handler, without pytest's KeyboardInterrupt) and waits to be stopped; without one,
+    trial 1 fails and the rest report step 1 (where the stopper ends them) and 2."""
+    from ray import tune
 
-    suite = get_suite("metaworld")
-    a, b, c = expand_trials(suite, tasks=["button-press"], algos=["bc"], seeds=3,
-                            profile="quick", ablation="none", overrides={"steps": 30}, grids={})
-    rows = [(a, {"step": 30}, None), (b, {"step": 15}, None), (c, {"step": 15}, "crashed")]
-    assert unfinished(rows, suite) == [b.key]
-    assert unfinished(rows[:1], suite) == [] and INTERRUPTED == 130
+    if config["n"] == 1 and not config["driver"]:
+        raise RuntimeError("crashed")
+    tune.report({"step": 1})
+    if config["n"] == 0 and config["driver"]:
+        os.kill(config["driver"], signal.SIGUSR1)
+        time.sleep(120)
+    tune.report({"step": 2})
+
+
+@pytest.mark.parametrize("interrupt", [False, True], ids=["finished", "interrupted"])
+def test_a_sweep_stopped_before_its_trials_ended_is_not_finished(local_ray, tmp_path, interrupt,
+                                                                capsys):
+    """Tune returns normally after Ctrl-C. ``sweep_exit_code``, the one exit code of grids
+    and searches, reads the trials' states Tune saved: some left unended is INTERRUPTED (so a
+    campaign stops there instead of marking the sweep finished and starting the next one, as
+    campaign cpu did); trials stopped early by the stopper (as ASHA does) count as ended, and
+    a failed one makes it 1."""
+    from ray import tune
+
+    from sweeps.outcome import INTERRUPTED, sweep_exit_code
+
+    tuner = tune.Tuner(
+        tune.with_resources(_stops_its_driver, {"cpu": 1}),
+        param_space={"n": tune.grid_search([0, 1, 2, 3]),
+                     "driver": os.getpid() if interrupt else 0},
+        run_config=tune.RunConfig(name="stopped", storage_path=str(tmp_path),
+                                  stop=None if interrupt else {"step": 1}, verbose=0))
+    grid = tuner.fit()
+    failed = [(str(r.config["n"]), r.error) for r in grid if r.error is not None]
+    code = sweep_exit_code(tmp_path / "stopped", failed)
+    err = capsys.readouterr().err
+    if interrupt:
+        assert failed == [] and code == INTERRUPTED == 130
+        # trial 0 at least (trials 1-3 may have ended before the signal landed)
+        assert re.search(r"sweep stopped stopped with [1-4] of 4 trials unfinished; continue "
+                         r"it with --resume", err)
+    else:
+        assert [name for name, _ in failed] == ["1"] and code == 1
+        assert "FAILED 1: RuntimeError: crashed" in err and "unfinished" not in err
+        assert all(r.metrics["step"] == 1 for r in grid if r.error is None)

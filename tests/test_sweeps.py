@@ -11,6 +11,7 @@ import pytest
 
 from preforl.errors import ConfigError
 from preforl.suites import get_suite
+from sweeps.outcome import INTERRUPTED
 from sweeps.run import main
 from sweeps.space import expand_trials, parse_grids
 from tests.conftest import start_and_stop, sweep_runs
@@ -387,7 +388,8 @@ def test_killed_sweep_resumes_with_one_run_per_trial(tmp_path, stop):
     argv = [sys.executable, "sweeps/run.py", *LOCAL, "--set", "steps=60", "--algos",
             "preforl,bc", "--seeds", "2", "--storage", str(tmp_path / "ray"),
             "--tracking-uri", uri, "--experiment", "kill"]
-    start_and_stop(argv, env, tmp_path / "ray" / "kill", "*/checkpoint_000001", stop, 300)
+    code = start_and_stop(argv, env, tmp_path / "ray" / "kill", "*/checkpoint_000001", stop, 300)
+    assert code == (INTERRUPTED if stop == signal.SIGINT else -signal.SIGKILL)
     resumed = subprocess.run([*argv, "--resume"], cwd=ROOT, env=env, capture_output=True,
                              text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
