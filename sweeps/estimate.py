@@ -1,25 +1,33 @@
-"""Wall-time estimates for ``--dry-run``: a short calibration measured in this process (seconds
-per training step and per evaluation episode at the trials' sizes), cached per machine.
+"""Wall-time estimates for ``--dry-run``: seconds per training step and per evaluation episode
+at the trials' sizes, on this machine, from the best source there is:
+
+1. **finished trials** (``record_trial``): every sweep trial that ends adds its own training and
+   evaluation seconds to the per-machine cache, so once a trial kind has run, its estimate is
+   what such trials really took (episodes that ended at success included);
+2. else a **probe** measured in this process and cached: a few training steps on synthetic data
+   and ``_PROBE_STEPS`` env steps of a random policy, extrapolated to the episode's time limit (a
+   random policy never succeeds early, so for tasks that end at success this is an upper bound,
+   and a loose one: see docs/benchmarks.md).
 
 A trial's time is steps x step seconds + its evaluations' episodes x episode seconds (spread
 over its 1 + eval-worker jobs), plus a fixed start-up allowance; trials run as many at a time
-as the CPUs hold. Evaluation episodes are timed to their time limit (a random policy never
-succeeds early), so tasks that end at success take less: the estimate is an upper bound there.
-"""
+as the CPUs hold."""
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import math
 import os
 import platform
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
 
+import filelock
 import gymnasium as gym
 import torch
 
@@ -32,26 +40,36 @@ from preforl.trainer import Trainer
 if TYPE_CHECKING:
     from sweeps.run import SweepPlan
 
-__all__ = ["Calibration", "Estimate", "calibrate", "estimate_plans"]
+__all__ = ["Calibration", "Estimate", "calibrate", "estimate_plans", "record_trial"]
 
 TRIAL_START_S = 10.0  # an allowance for a trial's start: Ray worker, imports, dataset load
 _PROBE_STEPS = 20  # env steps timed per calibration episode
 
 
+_PROBE = ("step_seconds", "episode_seconds", "load")
+
+
 @dataclass(frozen=True)
 class Calibration:
     step_seconds: float  # one training step
-    episode_seconds: float  # one evaluation episode to its time limit, in its lockstep job
-    load: float  # the 1-minute load average when it was measured (busy CPUs slow it down)
+    episode_seconds: float  # one evaluation episode, in its lockstep job
+    load: float  # a probe's 1-minute load average when measured (busy CPUs slow it); 0 else
+    source: str = "measured"  # "measured" now, "cached" probe, or "observed" in finished trials
 
 
-def calibrate(suite: Suite, task: str, config: TrainConfig, threads: int) -> tuple[Calibration, bool]:
-    """Measures (or reads from the cache) one trial kind; returns it and whether it was
-    measured now."""
+def calibrate(suite: Suite, task: str, config: TrainConfig, threads: int) -> Calibration:
+    """One trial kind's figures: from its finished trials on this machine, else a cached probe,
+    else a probe measured now (and cached)."""
     cache = _read_cache()
     key = _key(suite, task, config, threads)
-    if key in cache and set(cache[key]) == {"step_seconds", "episode_seconds", "load"}:
-        return Calibration(**cache[key]), False
+    entry = cache.get(key, {})
+    observed = entry.get("observed", {})
+    if observed.get("steps", 0) > 0 and observed.get("episodes", 0) > 0:
+        return Calibration(observed["train_s"] / observed["steps"],
+                           observed["eval_job_s"] / observed["episodes"], 0.0, "observed")
+    if all(name in entry for name in _PROBE):
+        return Calibration(entry["step_seconds"], entry["episode_seconds"], entry["load"],
+                           "cached")
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
@@ -85,9 +103,28 @@ def calibrate(suite: Suite, task: str, config: TrainConfig, threads: int) -> tup
         torch.set_num_threads(previous)
     measured = Calibration(step_seconds=step, episode_seconds=per_step * limit,
                            load=os.getloadavg()[0])
-    cache[key] = measured.__dict__
-    _write_cache(cache)
-    return measured, True
+    with _locked_cache() as cache:
+        cache.setdefault(key, {}).update({name: getattr(measured, name) for name in _PROBE})
+    return measured
+
+
+def record_trial(suite: Suite, task: str, config: TrainConfig, threads: int, *,
+                 train_seconds: float, steps: int, eval_seconds: float, episodes: int,
+                 eval_jobs: int) -> None:
+    """Adds a finished trial's own seconds (this attempt's: ``steps`` training steps,
+    ``episodes`` evaluation episodes played in ``eval_jobs`` jobs at once) to its kind's figures
+    in this machine's cache, which ``calibrate`` prefers to a probe from then on."""
+    if steps <= 0:
+        return
+    with _locked_cache() as cache:
+        observed = cache.setdefault(_key(suite, task, config, threads), {}).setdefault(
+            "observed", {"trials": 0, "train_s": 0.0, "steps": 0, "eval_job_s": 0.0,
+                         "episodes": 0})
+        observed["trials"] += 1
+        observed["train_s"] += train_seconds
+        observed["steps"] += steps
+        observed["eval_job_s"] += eval_seconds * eval_jobs
+        observed["episodes"] += episodes
 
 
 @dataclass
@@ -97,25 +134,29 @@ class Estimate:
     train_s: float
     eval_s: float
     start_s: float
-    measured: int
-    cached: int
-    max_load: float = 0.0
+    sources: dict[str, int]  # trials per calibration source (Calibration.source)
+    max_load: float = 0.0  # the busiest probe's load average
 
     @property
     def wall_s(self) -> float:
         return (self.train_s + self.eval_s + self.start_s) / self.parallel
 
     def summary(self) -> str:
+        counts = {name: self.sources.get(name, 0) for name in ("observed", "cached", "measured")}
+        probes = counts["cached"] + counts["measured"]
+        cpus = os.cpu_count() or 1
         return (f"estimated wall time on this machine: {_hours(self.wall_s)} ({self.trials} trials, "
                 f"{self.parallel} at a time; trial time {_hours(self.train_s)} training, "
                 f"{_hours(self.eval_s)} evaluation, {_hours(self.start_s)} start-up at "
-                f"{TRIAL_START_S:g} s a trial); calibration: {self.measured} measured now, "
-                f"{self.cached} from {_cache_path()}. Evaluation episodes are counted to their "
-                f"time limit: an upper bound for tasks that end at success"
-                + (f". Measured while the machine was busy (load average up to "
-                   f"{self.max_load:.1f} on {os.cpu_count()} CPUs): the estimate is high; delete "
-                   f"the cache and rerun on an idle machine" if self.max_load > (os.cpu_count()
-                                                                                 or 1) else ""))
+                f"{TRIAL_START_S:g} s a trial); calibration of the trials: {counts['observed']} "
+                f"from finished trials of their kind, {counts['cached']} from cached probes, "
+                f"{counts['measured']} probed now (cache {_cache_path()})"
+                + (". A probe counts evaluation episodes to their time limit: an upper bound "
+                   "for tasks that end at success" if probes else "")
+                + (f". Probed while the machine was busy (load average up to "
+                   f"{self.max_load:.1f} on {cpus} CPUs): the estimate is high; delete the "
+                   f"probes from the cache and rerun on an idle machine"
+                   if probes and self.max_load > cpus else ""))
 
 
 def estimate_plans(plans: Sequence[SweepPlan], *, cpus_per_trial: int, eval_workers: int,
@@ -123,14 +164,12 @@ def estimate_plans(plans: Sequence[SweepPlan], *, cpus_per_trial: int, eval_work
     cpus = num_cpus or os.cpu_count() or 1
     threads = cpus_per_trial + eval_workers
     estimate = Estimate(trials=0, parallel=max(1, cpus // threads), train_s=0.0, eval_s=0.0,
-                        start_s=0.0, measured=0, cached=0)
+                        start_s=0.0, sources={})
     for plan in plans:
         for trial in plan.trials:
             config = trial.config(plan.suite)
-            calibration, fresh = calibrate(plan.suite.for_obs(config.obs), trial.task, config,
-                                           threads)
-            estimate.measured += fresh
-            estimate.cached += not fresh
+            calibration = calibrate(plan.suite.for_obs(config.obs), trial.task, config, threads)
+            estimate.sources[calibration.source] = estimate.sources.get(calibration.source, 0) + 1
             estimate.max_load = max(estimate.max_load, calibration.load)
             interval = max(1, config.eval_every or config.steps)
             evaluations = math.ceil(config.steps / interval) if config.eval_episodes else 0
@@ -177,12 +216,18 @@ def _read_cache() -> dict[str, Any]:
         return {}
 
 
-def _write_cache(cache: dict[str, Any]) -> None:
+@contextlib.contextmanager
+def _locked_cache() -> Iterator[dict[str, Any]]:
+    """The cache to update in place, written back (atomically) under an inter-process lock:
+    trials that end at the same moment add to it without losing each other's figures."""
     path = _cache_path()
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(cache, indent=1) + "\n")
-    tmp.replace(path)
+    with filelock.FileLock(path.with_name(path.name + ".lock"), timeout=60):
+        cache = _read_cache()
+        yield cache
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(cache, indent=1) + "\n")
+        tmp.replace(path)
 
 
 def _hours(seconds: float) -> str:

@@ -4,7 +4,9 @@ It trains in chunks of ``eval_every`` steps; after each chunk it evaluates (epis
 out as Ray tasks when the trial has evaluation bundles) and reports the metrics with a
 checkpoint, so a retried or resumed trial continues from its last report, not from zero. The
 train metrics logged in between travel with the report as ``history`` (the driver's MLflow
-callback logs each point with its own step).
+callback logs each point with its own step). A trial that ends adds its own training and
+evaluation seconds to this machine's calibration cache (``sweeps/estimate.py``), from which
+``--dry-run`` estimates trials of its kind.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, cast
 
+import filelock
 import ray
 import torch
 from ray import tune
@@ -27,6 +30,7 @@ from preforl.logger import NullLogger
 from preforl.run import evaluator, load_dataset
 from preforl.suites import get_suite
 from preforl.trainer import CHECKPOINT_NAME, Trainer
+from sweeps.estimate import record_trial
 from sweeps.executor import RayExecutor
 from sweeps.space import TrialSpec
 
@@ -89,6 +93,7 @@ def train_trial(trial: dict[str, Any]) -> None:
         info["dataset_digest"] = minari_store.dataset_digest(dataset.dataset_id)
     interval = max(1, config.eval_every or config.steps)
     done = checkpoint is not None and trainer.step >= config.steps
+    first_step, spent = trainer.step, {"train_seconds": 0.0, "eval_seconds": 0.0, "episodes": 0}
     while not done:
         started = time.perf_counter()
         target = min(config.steps, (trainer.step // interval + 1) * interval)
@@ -97,9 +102,17 @@ def train_trial(trial: dict[str, Any]) -> None:
         if evaluate:
             metrics.update(trainer.run_evaluation(evaluate))
             timing["eval_seconds"] = time.perf_counter() - started - timing["train_seconds"]
+            spent["episodes"] += config.eval_episodes
+        for name, seconds in timing.items():
+            spent[name] += seconds
         with checkpoint_folder() as folder:
             trainer.save(folder / CHECKPOINT_NAME)
             tune.report({**metrics, **info, **timing, "step": trainer.step,
                          "history": cast(HistoryLogger, trainer.logger).drain()},
                         checkpoint=tune.Checkpoint.from_directory(folder))
         done = trainer.step >= config.steps
+    with contextlib.suppress(OSError, filelock.Timeout):  # a figure for --dry-run, never a failure
+        record_trial(suite.for_obs(config.obs), spec.task, config,
+                     int(trial["cpus"]) + eval_workers, train_seconds=spent["train_seconds"],
+                     steps=trainer.step - first_step, eval_seconds=spent["eval_seconds"],
+                     episodes=int(spent["episodes"]), eval_jobs=1 + eval_workers)

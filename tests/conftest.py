@@ -72,6 +72,13 @@ def assert_matches_one_env_loop(make_env, obs_dim, act_dim, seeds, encoder=None,
     return vectorised
 
 
+@pytest.fixture(autouse=True, scope="session")
+def calibration_cache(tmp_path_factory):
+    """The tests' trials and dry runs keep their timing figures (``sweeps/estimate.py``) in a
+    temp cache, inherited by subprocesses and Ray workers, never in this machine's."""
+    os.environ["PREFORL_CACHE"] = str(tmp_path_factory.mktemp("preforl-cache"))
+
+
 @pytest.fixture(scope="module")
 def local_ray(tmp_path_factory):
     """A local 2-core Ray for one test module, its workers reading a fresh datasets folder and

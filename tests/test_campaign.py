@@ -97,11 +97,49 @@ def test_dry_run_prints_trials_and_an_estimate_and_starts_nothing(tmp_path, caps
     assert "sweep tiny-first: 1 trials" in out and "sweep tiny-second: 2 trials" in out
     assert "metaworld-button-press-preforl-sigma=0.05-seed0" in out
     assert "tiny: 3 trials" in out and "estimated wall time on this machine" in out
-    assert "measured now" in out and (tmp_path / "cache" / "calibration.json").exists()
+    # the two sigma trials share a kind (sizes, threads): the second reads the first's probe
+    assert "0 from finished trials of their kind, 1 from cached probes, 2 probed now" in out
+    assert (tmp_path / "cache" / "calibration.json").exists()
     assert not ray.is_initialized() and not (tmp_path / "ray").exists()
     assert not (tmp_path / "datasets").exists()  # no dataset was generated either
     assert main(argv) == 0  # the second estimate reads the cached calibration
-    assert "0 measured now, 3 from" in capsys.readouterr().out
+    assert "3 from cached probes, 0 probed now" in capsys.readouterr().out
+
+
+def test_the_estimate_uses_what_finished_trials_of_a_kind_took(tmp_path, monkeypatch):
+    """Two finished trials' own seconds replace the probe: per step, their training seconds
+    over their steps; per episode, their evaluation seconds times the jobs that played them
+    over their episodes. The estimate of a trial is then hand-checkable, and no probe runs."""
+    from preforl.trainer import Trainer
+    from sweeps.estimate import TRIAL_START_S, calibrate, record_trial
+    from sweeps.run import parser, plan_sweep
+
+    monkeypatch.setenv("PREFORL_CACHE", str(tmp_path / "cache"))
+    args = parser().parse_args(["--suite", "metaworld", "--tasks", "button-press", "--algos",
+                                "bc", "--seeds", "1", "--profile", "quick", "--set",
+                                "steps=300", "eval_every=100", "--eval-episodes", "4",
+                                "--dry-run"])
+    plan = plan_sweep(args)
+    suite, (trial,) = plan.suite, plan.trials
+    config = trial.config(suite)
+    record_trial(suite, "button-press", config, 1, train_seconds=6.0, steps=300,
+                 eval_seconds=3.0, episodes=12, eval_jobs=1)
+    record_trial(suite, "button-press", config, 1, train_seconds=2.0, steps=100,
+                 eval_seconds=1.0, episodes=4, eval_jobs=2)  # a retried attempt's share
+    monkeypatch.setattr(Trainer, "create", None)  # a probe would fail
+    calibration = calibrate(suite, "button-press", config, 1)
+    assert calibration.source == "observed"
+    assert calibration.step_seconds == pytest.approx(8.0 / 400)
+    assert calibration.episode_seconds == pytest.approx((3.0 + 2.0) / 16)
+    from sweeps.estimate import estimate_plans
+
+    estimate = estimate_plans([plan], cpus_per_trial=1, eval_workers=0, num_cpus=2)
+    # 300 steps x 0.02 s, 3 evaluations x 4 episodes x 0.3125 s, one start-up; 1 trial at a time
+    assert estimate.wall_s == pytest.approx((6.0 + 3.75 + TRIAL_START_S) / 2)
+    assert estimate.parallel == 2
+    summary = estimate.summary()
+    assert "1 from finished trials of their kind, 0 from cached probes, 0 probed now" in summary
+    assert "upper bound" not in summary  # what a probe's figure is, not an observed one
 
 
 def test_a_killed_campaign_resumes_with_one_finished_run_per_trial(tmp_path):

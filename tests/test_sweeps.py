@@ -237,11 +237,30 @@ def test_ray_executor_runs_its_local_job_on_its_device_and_cancels_the_tasks_if_
     assert devices == ["cuda:0"] and len(cancelled) == 2
 
 
+def observed_trials(task, algo, threads):
+    """What the finished trials of a kind added to the calibration cache (sweeps/estimate.py):
+    trials, steps and evaluation episodes, summed over the cache's entries of that kind."""
+    path = Path(os.environ["PREFORL_CACHE"]) / "calibration.json"
+    cache = json.loads(path.read_text()) if path.exists() else {}
+    totals = {"trials": 0, "steps": 0, "episodes": 0}
+    for key, entry in cache.items():
+        suite, task_, sizes, threads_ = json.loads(key)[:4]
+        if (task_, sizes["algo"], sizes["hidden"], threads_) == (task, algo, [16, 16], threads):
+            for name in totals:
+                totals[name] += entry.get("observed", {}).get(name, 0)
+    return totals
+
+
 def test_small_ablation_sweep_logs_every_trial(local_ray, tmp_path, capsys):
     uri = f"sqlite:///{tmp_path}/mlflow.db"
+    before = observed_trials("button-press", "preforl", 2)
     assert main([*LOCAL, "--algos", "preforl", "--grid", "sigma=0.01,0.05", "--seeds", "2",
                  "--storage", str(tmp_path / "ray"), "--tracking-uri", uri,
                  "--experiment", "abl"]) == 0
+    # each trial added its own seconds for --dry-run: 20 steps, 2 evaluations of 2 episodes
+    after = observed_trials("button-press", "preforl", 2)
+    assert {name: after[name] - before[name] for name in after} == {
+        "trials": 4, "steps": 80, "episodes": 16}
     captured = capsys.readouterr()
     out = captured.out
     assert "| button-press | preforl | sigma=0.01 |" in out and "2/2 |" in out
