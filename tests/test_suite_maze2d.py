@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 
 import minari
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 from preforl.__main__ import main
 from preforl.data import maze2d
 from preforl.data.maze_planner import MazePlanner, WaypointController
+from preforl.errors import DatasetError
 from preforl.evaluate import EpisodeRecord
 from preforl.scoring import goals_score
 from preforl.suites import get_suite
@@ -242,6 +244,27 @@ def test_relabelled_cpl_variant_has_failures(root):
         assert np.array_equal(cpl.observations[rows], plain.observations[rows])
     again = maze2d.load_relabelled("umaze", GOALS)
     assert np.array_equal(again.observations, cpl.observations)
+
+
+def test_the_relabelled_variant_has_a_digest_of_its_base_files_and_its_name(root):
+    """A sweep trial logs its dataset's digest: the variant has no files of its own (campaign
+    cpu's CPL trials failed asking to download it), so it hashes its base's, then its name."""
+    import hashlib
+
+    from preforl.data import minari_store
+
+    did = maze2d.collect("umaze", GOALS, progress=False)
+    variant = maze2d.load_relabelled("umaze", GOALS).dataset_id
+    data = minari_store.dataset_path(did) / "data"
+    files = sorted(p for p in data.rglob("*") if p.is_file())
+    expected = hashlib.sha256(b"".join(
+        [f.relative_to(data).as_posix().encode() + b"\0" + f.read_bytes() for f in files]
+        + [b"\0variant\0relabel33pct-s0"])).hexdigest()[:16]
+    assert minari_store.dataset_digest(variant) == expected
+    assert minari_store.dataset_digest(did) != expected
+    shutil.rmtree(minari_store.dataset_path(did))
+    with pytest.raises(DatasetError, match=f"'{did}' is not on disk"):  # the base, to collect
+        minari_store.dataset_digest(variant)
 
 
 def test_missing_dataset_names_the_collect_command(root):

@@ -349,14 +349,20 @@ def load_trajectories(
 
 
 def dataset_digest(dataset_id: str, *, missing_hint: str | None = None) -> str:
-    """First 16 hex digits of a sha256 over the dataset's files (relative names and bytes)."""
-    data = dataset_path(dataset_id) / "data"
+    """First 16 hex digits of a sha256 over the dataset's files (relative names and bytes). A
+    load-time variant ``<id>+<variant>`` (nothing of its own on disk: Maze2D's relabelled
+    failures for CPL, ``preforl/data/maze2d.py``) hashes its base dataset's files, then the
+    variant's name."""
+    base, plus, variant = dataset_id.partition("+")
+    data = dataset_path(base) / "data"
     if not data.is_dir():
-        raise missing_dataset_error(dataset_id, missing_hint)
+        raise missing_dataset_error(base, missing_hint)
     digest = hashlib.sha256()
     for file in sorted(p for p in data.rglob("*") if p.is_file()):
         digest.update(file.relative_to(data).as_posix().encode() + b"\0")
         with open(file, "rb") as handle:
             for chunk in iter(lambda: handle.read(1 << 20), b""):
                 digest.update(chunk)
+    if plus:
+        digest.update(b"\0variant\0" + variant.encode())
     return digest.hexdigest()[:16]
