@@ -110,6 +110,13 @@ def sweep_runs(uri, experiment):
     return client, parents[0], kids
 
 
+def driver_env(tmp_path):
+    """The environment of a sweep driver started as a subprocess: datasets in ``tmp_path``,
+    the repository importable (by it and its Ray workers)."""
+    return {**os.environ, "MINARI_DATASETS_PATH": str(tmp_path / "datasets"),
+            "PYTHONPATH": str(ROOT)}
+
+
 def start_and_stop(argv, env, folder, pattern, stop=signal.SIGKILL, wait_s=400):
     """Starts a sweep driver (``argv``, in the repository root, in its own session), waits up to
     ``wait_s`` for a file matching the glob ``pattern`` under ``folder``, then stops it: Ctrl-C

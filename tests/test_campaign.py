@@ -14,7 +14,7 @@ from mlflow import MlflowClient
 
 from sweeps.campaign import load_campaign
 from sweeps.run import main
-from tests.conftest import start_and_stop
+from tests.conftest import driver_env, start_and_stop
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_SET = ('set = { steps = 30, eval_every = 15, hidden = [16, 16], batch_size = 8, k = 20, '
@@ -144,8 +144,7 @@ def test_the_estimate_uses_what_finished_trials_of_a_kind_took(tmp_path, monkeyp
 
 def test_a_killed_campaign_resumes_with_one_finished_run_per_trial(tmp_path):
     uri = f"sqlite:///{tmp_path}/mlflow.db"
-    env = {**os.environ, "MINARI_DATASETS_PATH": str(tmp_path / "datasets"),
-           "PYTHONPATH": str(ROOT)}
+    env = driver_env(tmp_path)
     # the second sweep's trials run 20 evaluation points, so the kill lands inside it
     head, _, tail = TINY.rpartition(TINY_SET)
     path = write_campaign(tmp_path, head + TINY_SET.replace("steps = 30", "steps = 300") + tail)

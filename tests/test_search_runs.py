@@ -2,7 +2,6 @@
 resumed): one MLflow run per configuration, task and seed, and the scheduler's stops said."""
 
 import dataclasses
-import os
 import signal
 import subprocess
 import sys
@@ -11,7 +10,7 @@ import pytest
 
 from sweeps.outcome import INTERRUPTED
 from sweeps.run import main
-from tests.conftest import ROOT, start_and_stop, sweep_runs
+from tests.conftest import ROOT, driver_env, start_and_stop, sweep_runs
 from tests.test_search import SEARCH, TINY, plan, suggest_keys, tune_space
 
 
@@ -115,8 +114,7 @@ def test_a_killed_search_resumes_with_its_searcher_and_one_run_per_member(tmp_pa
     from sweeps.searchers import searcher
 
     uri = f"sqlite:///{tmp_path}/mlflow.db"
-    env = {**os.environ, "MINARI_DATASETS_PATH": str(tmp_path / "datasets"),
-           "PYTHONPATH": str(ROOT)}
+    env = driver_env(tmp_path)
     options = [*SEARCH, "--set", "steps=40", "--num-samples", "3", "--seeds", "2",
                "--max-concurrent", "1", "--search-seed", "7"]
     argv = [sys.executable, "sweeps/run.py", *options, "--num-cpus", "2", "--storage",

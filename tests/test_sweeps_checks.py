@@ -1,0 +1,180 @@
+"""The sweep service before and around Ray: grids expanded, every bad input refused before
+Ray starts, and the MLflow callback's resume and replay rules (no Ray). The sweeps on local
+Ray are in tests/test_sweeps.py."""
+
+import subprocess
+import sys
+
+import pytest
+
+from preforl.errors import ConfigError
+from preforl.suites import get_suite
+from sweeps.run import main
+from sweeps.space import expand_trials, parse_grids
+from tests.conftest import ROOT, sweep_runs
+
+
+# -- search spaces ----------------------------------------------------------------------------
+def test_ablation_grids_cross_tasks_algos_and_seeds():
+    suite = get_suite("metaworld")
+    trials = expand_trials(suite, tasks=["door-open", "hammer"], algos=["preforl", "bc"], seeds=3,
+                           profile="quick", ablation="sigma", overrides={}, grids={})
+    assert len(trials) == 2 * 2 * 6 * 3
+    assert len({t.key for t in trials}) == len(trials)
+    assert trials[0].key == "metaworld-door-open-preforl-sigma=0.005-seed0"
+    assert {t.values["sigma"] for t in trials} == {0.005, 0.01, 0.02, 0.03, 0.05, 0.08}
+    k = expand_trials(suite, tasks=["hammer"], algos=["preforl"], seeds=1, profile="paper",
+                      ablation="k", overrides={}, grids={})
+    assert [(t.values["k"], t.values["window"]) for t in k] == [(20, 200), (50, 200), (100, 200),
+                                                               (150, 200)]
+    assert "window" not in k[0].swept  # fixed at 200, not part of the name
+    ratio = expand_trials(suite, tasks=["hammer"], algos=["preforl"], seeds=1, profile="quick",
+                          ablation="ratio", overrides={}, grids=parse_grids(["alpha=0.1,1"]))
+    assert len(ratio) == 8 and ratio[-1].key.endswith("ratio=inf-alpha=1-seed0")
+
+
+def test_grid_and_set_values_are_validated_before_anything_runs():
+    suite = get_suite("metaworld")
+    with pytest.raises(ConfigError, match="lam must be in"):
+        expand_trials(suite, tasks=["hammer"], algos=["preforl"], seeds=1, profile="quick",
+                      ablation="none", overrides={}, grids=parse_grids(["lam=0.5,2"]))
+    with pytest.raises(ConfigError, match="both swept and fixed"):
+        expand_trials(suite, tasks=["hammer"], algos=["preforl"], seeds=1, profile="quick",
+                      ablation="lambda", overrides={"lam": "0.5"}, grids={})
+
+
+def test_missing_published_datasets_fail_before_ray_starts(capsys, tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
+    assert main(["--suite", "adroit", "--tasks", "pen-human,door-expert",
+                 "--storage", str(tmp_path / "ray")]) == 2
+    err = capsys.readouterr().err
+    assert "2 Minari dataset(s) of this sweep are not on disk" in err
+    assert str(tmp_path / "datasets") in err
+    assert ("minari download D4RL/door/expert-v2 && minari download D4RL/pen/human-v2") in err
+    assert not (tmp_path / "ray").exists()
+
+
+def test_unwritable_report_dir_fails_before_ray_starts(capsys, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")  # a folder under a file cannot be made, even by root
+    assert main(["--suite", "metaworld", "--storage", str(tmp_path / "ray"),
+                 "--report-dir", str(blocker / "report")]) == 2
+    assert f"cannot create --report-dir {blocker / 'report'}" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["--suite", "metaworld", "--tasks", "dance"], "unknown task 'dance'"),
+    (["--suite", "metaworld", "--seeds", "0"], "--seeds must be >= 1"),
+    (["--suite", "metaworld", "--algos", "dqn"], "unknown algo dqn"),
+    (["--suite", "metaworld", "--set", "sigmaa=1"], "unknown hyperparameter sigmaa"),
+    (["--suite", "metaworld", "--grid", "seed=1,2"], "seed is set by --seeds, not --set or --grid"),
+    (["--suite", "metaworld", "--set", "algo=bc"], "algo is set by --algos, not --set or --grid"),
+    (["--suite", "metaworld", "--tracking-uri", "http://127.0.0.1:9"],
+     "cannot reach the MLflow tracking server"),
+    (["--suite", "metaworld", "--tracking-uri", "./mlruns"],
+     "--tracking-uri ./mlruns: MLflow 3 keeps runs in a database or behind a server"),
+    (["--suite", "metaworld", "--tracking-uri", "file:///tmp/mlruns"], "use sqlite:///PATH"),
+    (["--suite", "metaworld", "--tracking-uri", "foo://bar"], "http(s)://HOST:PORT"),
+])
+def test_bad_input_fails_before_any_trial(argv, fragment, capsys, tmp_path):
+    assert main([*argv, "--storage", str(tmp_path / "ray")]) == 2
+    assert fragment in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("option, value, fragment", [
+    ("--cpus-per-trial", "0", "must be >= 1, got 0"), ("--eval-workers", "-1", "must be >= 0"),
+    ("--eval-workers", "x", "invalid int value: 'x'"), ("--num-cpus", "0", "must be >= 1"),
+    ("--gpus-per-trial", "-1", "must be >= 0"),
+    ("--gpus-per-trial", "1.5", "must be at most 1 or a whole number"),
+    ("--max-failures", "-2", "must be >= 0"), ("--eval-episodes", "0", "must be >= 1"),
+])
+def test_bad_resource_counts_fail_before_ray_starts(option, value, fragment, capsys, tmp_path):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--suite", "metaworld", option, value, "--storage", str(tmp_path / "ray")])
+    assert exit_info.value.code == 2
+    assert f"argument {option}: {fragment}" in capsys.readouterr().err
+    assert not (tmp_path / "ray").exists()
+
+
+@pytest.mark.parametrize("argv", [["--suite", "atari"], ["--suite", "metaworld", "--ablation", "x"]])
+def test_unknown_suite_or_ablation_lists_choices(argv, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err
+
+
+def test_unreachable_ray_address(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "sweeps/run.py", "--suite", "metaworld", "--address", "127.0.0.1:1",
+         "--storage", str(tmp_path / "ray"), "--tracking-uri", f"sqlite:///{tmp_path}/m.db"],
+        cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "cannot connect to the Ray cluster at '127.0.0.1:1'" in proc.stderr
+
+
+class FakeTrial:
+    """What the MLflow callback reads of a Tune trial."""
+
+    def __init__(self, spec):
+        self.trial_id, self.config = "t0", {"spec": spec.as_dict()}
+
+    def __str__(self):
+        return self.config["spec"]["key"]
+
+
+def test_a_callback_pickled_by_an_older_version_resumes_with_the_new_attributes(tmp_path):
+    """``--resume`` unpickles the callback Tune saved at the sweep's start: one saved before
+    ``description`` existed (as campaign cpu's first sweep was) still logs, with the default."""
+    import pickle
+
+    from sweeps.mlflow_callback import MlflowSweepCallback
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    saved = MlflowSweepCallback(uri, "old", "old", {"suite": "metaworld"}, description="x")
+    state = saved.__getstate__()
+    del state["description"], state["outage_timeout"]  # what an older version pickled
+    old = object.__new__(MlflowSweepCallback)
+    old.__dict__.update(state)
+    restored = pickle.loads(pickle.dumps(old))
+    assert restored.description == "" and restored.outage_timeout == 600.0
+    spec = expand_trials(get_suite("metaworld"), tasks=["button-press"], algos=["bc"], seeds=1,
+                         profile="quick", ablation="none", overrides={}, grids={})[0]
+    restored._log_result(FakeTrial(spec), {"history": [{"step": 5, "train/loss": 0.5}]}, 1000)
+    _, parent, kids = sweep_runs(uri, "old")
+    assert parent.data.params["suite"] == "metaworld" and len(kids) == 1
+
+
+def test_a_replayed_report_adds_no_metric_points(tmp_path, caplog):
+    """After a killed driver, a resumed trial reports steps its run already holds again (Tune's
+    state is older than the MLflow record): one point per metric and step stays."""
+    from sweeps.mlflow_callback import MlflowSweepCallback
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    spec = expand_trials(get_suite("metaworld"), tasks=["button-press"], algos=["bc"], seeds=1,
+                         profile="quick", ablation="none", overrides={}, grids={})[0]
+    first = [{"step": 5, "train/loss": 0.5}, {"step": 10, "train/loss": 0.25, "eval/score": 1.0}]
+    MlflowSweepCallback(uri, "replay", "replay", {})._log_result(
+        FakeTrial(spec), {"history": first}, timestamp=1000)
+    resumed = MlflowSweepCallback(uri, "replay", "replay", {})  # a new driver, --resume
+    replay = [*first, {"step": 15, "train/loss": 0.125}]
+    resumed._log_result(FakeTrial(spec), {"history": replay}, timestamp=2000)
+    resumed._log_result(FakeTrial(spec), {"history": replay}, timestamp=3000)  # and once more
+    assert not caplog.records
+    resumed._log_result(FakeTrial(spec), {"history": [{"step": 15, "train/loss": 9.0}]}, 4000)
+    assert "train/loss = 9.0 at step 15 again, 0.125 the first time" in caplog.text
+    client, _, kids = sweep_runs(uri, "replay")
+    history = {key: [(m.step, m.value) for m in client.get_metric_history(kids[0].info.run_id,
+                                                                          key)]
+               for key in ("train/loss", "eval/score")}
+    assert history == {"train/loss": [(5, 0.5), (10, 0.25), (15, 0.125)],
+                       "eval/score": [(10, 1.0)]}
+
+
+def test_several_pairs_follow_one_set_or_grid():
+    from sweeps.run import parser
+
+    args = parser().parse_args(["--suite", "metaworld", "--set", "steps=5", "k=20", "--set",
+                                "lam=1", "--grid", "sigma=0.01,0.02", "alpha=0.1,1"])
+    assert args.set == ["steps=5", "k=20", "lam=1"]
+    assert args.grid == ["sigma=0.01,0.02", "alpha=0.1,1"]
