@@ -35,6 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from preforl.config import TrainConfig  # noqa: E402
 from preforl.data.synthetic import synthetic_dataset  # noqa: E402
+from preforl.inference import bf16_kernels_available  # noqa: E402
 from preforl.trainer import Trainer, resolve_device  # noqa: E402
 
 PRESETS = {  # the paper's sizes (Tables 10 and 11)
@@ -75,6 +76,18 @@ def matmul_peak(dtype: torch.dtype, device: torch.device, size: int = 2048,
         synchronize(device)
         best = max(best, 5 * 2 * size**3 / (time.perf_counter() - start))
     return best
+
+
+def precision_peak(precision: str, device: torch.device) -> float:
+    """The matmul peak of a precision; 0 for bf16 on a CPU without bf16 kernels (no peak to
+    compare with: the emulated matmul takes minutes to time and means nothing)."""
+    if precision == "bf16" and device.type == "cpu" and not bf16_kernels_available():
+        return 0.0
+    return matmul_peak(torch.bfloat16 if precision == "bf16" else torch.float32, device)
+
+
+def _percent(fraction: float | None) -> str:
+    return "   —" if fraction is None else f"{100 * fraction:4.1f}%"
 
 
 def peak_memory_gib(device: torch.device) -> float:
@@ -122,8 +135,9 @@ def bench(obs_dim: int, act_dim: int, hidden: tuple[int, ...], batch_size: int, 
         flops = step_flops(obs_dim, act_dim, hidden, batch_size * k)
     steps_per_s = time_steps(trainer, warmup=warmup, seconds=seconds, min_steps=min_steps)
     peaks = peaks or {}
-    peak = peaks.get(precision) or matmul_peak(torch.bfloat16 if precision == "bf16"
-                                               else torch.float32, trainer.device)
+    peak = peaks.get(precision)
+    if peak is None:
+        peak = precision_peak(precision, trainer.device)
     return {"device": str(trainer.device), "obs": obs, "encoder": encoder if image else None,
             "encoder_chunk": encoder_chunk if image else None, "obs_dim": obs_dim,
             "act_dim": act_dim, "hidden": list(hidden), "batch_size": batch_size, "k": k,
@@ -131,7 +145,7 @@ def bench(obs_dim: int, act_dim: int, hidden: tuple[int, ...], batch_size: int, 
             "steps_per_s": steps_per_s,
             "states_per_s": steps_per_s * batch_size * k,  # positive states or frames
             "flops_per_step": flops, "achieved_flops": flops * steps_per_s, "peak_flops": peak,
-            "fraction_of_peak": flops * steps_per_s / peak,
+            "fraction_of_peak": flops * steps_per_s / peak if peak else None,
             "peak_memory_gib": peak_memory_gib(trainer.device)}
 
 
@@ -163,11 +177,12 @@ def main() -> None:
              if getattr(args, name) is not None}
     single = bool(given) or args.precision is not None or args.json or args.obs == "image"
     device = resolve_device(args.device)
-    peaks = {"fp32": matmul_peak(torch.float32, device),
-             "bf16": matmul_peak(torch.bfloat16, device)}
+    peaks = {precision: precision_peak(precision, device) for precision in ("fp32", "bf16")}
     where = f"{torch.get_num_threads()} threads" if device.type == "cpu" else str(device)
-    print(f"matmul peak ({where}): fp32 {peaks['fp32'] / 1e9:.0f} "
-          f"GFLOP/s, bf16 {peaks['bf16'] / 1e9:.0f} GFLOP/s")
+    bf16 = (f"{peaks['bf16'] / 1e9:.0f} GFLOP/s" if peaks["bf16"] else
+            "none: this CPU has no bf16 matmul kernels (AVX-512 BF16 or AMX), bf16 is emulated "
+            "and slow; train in fp32 here (precision=auto does)")
+    print(f"matmul peak ({where}): fp32 {peaks['fp32'] / 1e9:.0f} GFLOP/s, bf16 {bf16}")
     precisions = (args.precision,) if args.precision else ("fp32", "bf16")
     if args.obs == "image":
         settings = [(IMAGE_PRESET, precision) for precision in precisions]
@@ -189,7 +204,7 @@ def main() -> None:
               f"({1 / result['steps_per_s']:.3g} s/step)  "
               f"{result['flops_per_step'] / 1e9:6.1f} GFLOP/step  "
               f"{result['achieved_flops'] / 1e9:6.0f} GFLOP/s = "
-              f"{100 * result['fraction_of_peak']:4.1f}% of the {precision} peak  "
+              f"{_percent(result['fraction_of_peak'])} of the {precision} peak  "
               f"peak memory {result['peak_memory_gib']:.1f} GiB")
     if args.json:
         print(json.dumps(results[0] if len(results) == 1 else results))

@@ -75,7 +75,7 @@ _METAWORLD_PAPER = {  # Table 11 on state observations (the paper's images: _MET
 _METAWORLD_QUICK = {  # CPU-sized: the paper's loss settings on a smaller net and budget
     **_METAWORLD_PAPER,
     "hidden": (256, 256, 256), "steps": 3000, "eval_episodes": 20, "eval_every": 1000,
-    "precision": "bf16",
+    "precision": "auto",
 }
 # Table 11 as in the paper: 84x84 RGB, pre-trained ResNet-50 fine-tuned (appendix H.2), the
 # MLP (1024, 1024, 1024) on its 2048 features; eval_every as for states (not in the table).
@@ -105,7 +105,7 @@ _ADROIT_PAPER = {  # Table 10 (eval: 20 episodes per point, Table 1)
 }
 _ADROIT_QUICK = {  # CPU-sized: Table 10's loss settings on a smaller net and budget
     **_ADROIT_PAPER,
-    "hidden": (256, 256, 256), "steps": 3000, "eval_every": 1000, "precision": "bf16",
+    "hidden": (256, 256, 256), "steps": 3000, "eval_every": 1000, "precision": "auto",
 }
 _SPARSE_MUJOCO_PAPER = {  # Table 14 (eval: 50 episodes per point, Table 2)
     "gamma": 1.0, "alpha": 0.1, "lam": 0.5, "k": 100, "window": 200, "batch_size": 64,
@@ -115,7 +115,7 @@ _SPARSE_MUJOCO_PAPER = {  # Table 14 (eval: 50 episodes per point, Table 2)
 _SPARSE_MUJOCO_QUICK = {  # CPU-sized: Table 14's loss settings on a smaller net and budget
     **_SPARSE_MUJOCO_PAPER,
     "hidden": (256, 256, 256), "steps": 3000, "eval_episodes": 20, "eval_every": 1000,
-    "precision": "bf16",
+    "precision": "auto",
 }
 # AntMaze: the paper gives no table. Our choice: the settings Tables 11 and 14 share (k 100,
 # batch 64, 15000 steps; Maze2D's 500 steps, Table 12, look too few for an 8-joint ant); the

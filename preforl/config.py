@@ -22,7 +22,7 @@ __all__ = ["ENCODERS", "OBSERVATIONS", "OPERATORS", "POLICIES", "PRECISIONS", "T
 
 OPERATORS = ("action", "state", "action+state")
 POLICIES = ("fixed_var", "gaussian")
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = ("fp32", "bf16", "auto")
 OBSERVATIONS = ("state", "image")
 ENCODERS = ("conv", "resnet50")
 
@@ -66,7 +66,8 @@ class TrainConfig:
     eval_every: int = _doc("gradient steps between evaluations (0 = only at the end)", 0)
     log_every: int = _doc("gradient steps between train-metric logs", 100)
     checkpoint_every: int = _doc("gradient steps between checkpoints (0 = only at the end)", 1000)
-    precision: str = _doc("fp32 | bf16 (autocast; loss and log-probs stay fp32)", "fp32")
+    precision: str = _doc("fp32 | bf16 (autocast; loss and log-probs stay fp32) | auto (bf16 "
+                          "where the device has bf16 matmul kernels, else fp32)", "fp32")
 
     def __post_init__(self) -> None:
         checks = [

@@ -14,7 +14,21 @@ import torch
 from preforl.policy import MLPPolicy
 
 __all__ = ["InferenceMLP", "PackedBf16Layer", "PackedFp32Layer", "RowMajorLayer",
-           "bf16_kernels_available", "inference_autocast", "inference_layout"]
+           "bf16_kernels_available", "inference_autocast", "inference_layout",
+           "resolve_precision"]
+
+
+def resolve_precision(precision: str, device: str | torch.device = "cpu") -> str:
+    """``auto`` as the precision that is fast on ``device``: bf16 where its matmuls have bf16
+    kernels (a CUDA GPU that supports bf16; a CPU with AVX-512 BF16 or AMX), else fp32. On a
+    CPU without them bf16 is emulated: measured 37x slower than fp32 on a 2-core AVX2 EPYC
+    (docs/benchmarks.md). ``fp32`` and ``bf16`` are kept as asked."""
+    if precision != "auto":
+        return precision
+    device = torch.device(device)
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    return "bf16" if device.type == "cpu" and bf16_kernels_available() else "fp32"
 
 
 def inference_layout(policy: MLPPolicy, precision: str, batch_size: int,
@@ -26,13 +40,14 @@ def inference_layout(policy: MLPPolicy, precision: str, batch_size: int,
     if torch.device(device).type != "cpu":
         return policy.to(device)
     # net is still the policy's own nn.Sequential: a policy is laid out once
-    policy.net = InferenceMLP(cast(torch.nn.Sequential, policy.net), precision, batch_size)
+    policy.net = InferenceMLP(cast(torch.nn.Sequential, policy.net),
+                              resolve_precision(precision, device), batch_size)
     return policy
 
 
 def inference_autocast(device: torch.device, precision: str) -> AbstractContextManager[Any]:
     """bf16 autocast for a bf16 policy on an accelerator (on the CPU ``InferenceMLP`` casts)."""
-    if device.type != "cpu" and precision == "bf16":
+    if device.type != "cpu" and resolve_precision(precision, device) == "bf16":
         return torch.autocast(device.type, dtype=torch.bfloat16)
     return nullcontext()
 

@@ -117,7 +117,8 @@ def train_run(
     trainer.logger.log_params({**config.to_params(), "dataset_id": dataset.dataset_id,
                                "suite": suite.name, "task": task})
     executor = executor or LocalExecutor(trainer.device)  # in-process: the trainer's device
-    evaluate = evaluator(suite, task, config, executor, eval_jobs) if config.eval_episodes else None
+    evaluate = (evaluator(suite, task, trainer.config, executor, eval_jobs)  # precision resolved
+                if config.eval_episodes else None)
     summary = trainer.fit(evaluate=evaluate, checkpoint_path=checkpoint, progress=progress)
     result = {
         "suite": suite.name,

@@ -24,6 +24,7 @@ from preforl.algorithms import Algorithm, StepTerms, get_algorithm
 from preforl.config import TrainConfig
 from preforl.data.trajectories import TrajectoryDataset
 from preforl.errors import ConfigError, PreforlError
+from preforl.inference import resolve_precision
 from preforl.logger import Logger, NullLogger
 from preforl.loss import pair_logits
 from preforl.pairs import PairBatch, PairSampler
@@ -89,8 +90,10 @@ class Trainer:
     def create(cls, config: TrainConfig, dataset: TrajectoryDataset, *,
                logger: Logger | None = None, device: str | torch.device = "auto") -> Trainer:
         """The run ``config`` describes, seeded: its algorithm, pair sampler, policy and
-        optimizer, on ``device`` (auto: a GPU if torch sees one)."""
+        optimizer, on ``device`` (auto: a GPU if torch sees one). ``precision=auto`` becomes
+        the device's (``Trainer.config`` holds what it trains with)."""
         device = resolve_device(device)
+        config = config.replace(precision=resolve_precision(config.precision, device))
         seed_everything(config.seed)
         algorithm = get_algorithm(config.algo)
         # First: it checks that the data suits the config (e.g. frames for obs=image).

@@ -75,7 +75,7 @@ class GroupRun:
                                      device=device)
             evaluate = None
             if config.eval_episodes:
-                evaluate = evaluator(suite, spec.task, config,
+                evaluate = evaluator(suite, spec.task, trainer.config,
                                      executor or LocalExecutor(trainer.device), jobs=eval_jobs)
             self.members.append(Member(spec, trainer, self.datasets[where], evaluate, rng_state()))
         set_rng_state(saved)
@@ -161,6 +161,7 @@ def train_group(trial: dict[str, Any]) -> None:
     context = ray.get_runtime_context()
     info: dict[str, Any] = {
         "node_id": context.get_node_id(), "device": str(run.members[0].trainer.device),
+        "trained_precision": run.members[0].trainer.config.precision,
         "gpu_ids": ",".join(str(g) for g in context.get_accelerator_ids().get("GPU", []))}
     datasets = {m.spec.key: m.dataset.dataset_id for m in run.members}
     digests = {} if checkpoint else {

@@ -84,10 +84,10 @@ def train_trial(trial: dict[str, Any]) -> None:
     if config.eval_episodes:  # one job in this process (on the trial's device), one per worker
         executor = (RayExecutor(local_device=trainer.device) if eval_workers
                     else LocalExecutor(trainer.device))
-        evaluate = evaluator(suite, spec.task, config, executor, jobs=1 + eval_workers)
+        evaluate = evaluator(suite, spec.task, trainer.config, executor, jobs=1 + eval_workers)
     context = ray.get_runtime_context()
     info = {"dataset_id": dataset.dataset_id, "node_id": context.get_node_id(),
-            "device": str(trainer.device),
+            "device": str(trainer.device), "trained_precision": trainer.config.precision,
             "gpu_ids": ",".join(str(g) for g in context.get_accelerator_ids().get("GPU", []))}
     if not checkpoint:
         info["dataset_digest"] = minari_store.dataset_digest(dataset.dataset_id)

@@ -124,6 +124,11 @@ def test_small_ablation_sweep_logs_every_trial(local_ray, tmp_path, capsys):
         assert run.data.tags["suite"] == "metaworld" and run.data.tags["algo"] == "preforl"
         assert run.data.params["sigma"] in ("0.01", "0.05") and run.data.params["k"] == "20"
         assert run.data.params["dataset_id"].startswith("metaworld/button-press/")
+        # the quick profile's precision=auto, and what it became on this machine
+        from preforl.inference import resolve_precision
+
+        assert run.data.params["precision"] == "auto"
+        assert run.data.tags["trained_precision"] == resolve_precision("auto", "cpu")
         assert not any(p.startswith("config/") for p in run.data.params)
         steps = [m.step for m in client.get_metric_history(run.info.run_id, "eval/score")]
         assert steps == [10, 20]

@@ -98,6 +98,25 @@ def test_bf16_trains(toy_dataset):
     assert mean_of(history, "train/accuracy") > 0.8
 
 
+@pytest.mark.parametrize("kernels, expected", [(True, "bf16"), (False, "fp32")])
+def test_auto_precision_is_bf16_only_where_the_cpu_has_bf16_kernels(toy_dataset, monkeypatch,
+                                                                    kernels, expected):
+    """A CPU without bf16 matmul kernels (AVX2 only) emulates bf16 about 37x slower than fp32:
+    ``auto`` (the quick profiles') trains and evaluates in fp32 there, bf16 elsewhere, and the
+    trainer's config says which; an explicit precision is kept as asked."""
+    import preforl.inference as inference
+
+    monkeypatch.setattr(inference, "bf16_kernels_available", lambda: kernels)
+    assert inference.resolve_precision("auto", "cpu") == expected
+    assert inference.resolve_precision("fp32", "cpu") == "fp32"
+    assert inference.resolve_precision("bf16", "cpu") == "bf16"
+    config = TrainConfig(algo="bc", hidden=(16,), batch_size=4, k=8, window=16, steps=2,
+                         precision="auto")
+    trainer = Trainer.create(config, toy_dataset, device="cpu")
+    assert trainer.config.precision == expected and config.precision == "auto"
+    assert isinstance(trainer._autocast(), torch.autocast) == (expected == "bf16")
+
+
 @pytest.mark.parametrize("values", [
     dict(), dict(ratio=5, operators="action+state", policy="gaussian"), dict(algo="cpl"),
     dict(algo="bc", bc_coeff=0.0), dict(bc_coeff=0.5),
