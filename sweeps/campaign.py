@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,7 +43,8 @@ from typing import Any
 from preforl.catalog import get_spec
 from preforl.errors import ConfigError, PreforlError
 
-__all__ = ["CAMPAIGNS_DIR", "Campaign", "CampaignSweep", "CampaignState", "load_campaign"]
+__all__ = ["CAMPAIGNS_DIR", "Campaign", "CampaignArchive", "CampaignState", "CampaignSweep",
+           "load_campaign"]
 
 CAMPAIGNS_DIR = Path(__file__).resolve().parent / "campaigns"
 _TOP_KEYS = {"description", "defaults", "sweep"}
@@ -71,6 +73,18 @@ class Campaign:
     @property
     def experiments(self) -> list[str]:
         return [sweep.experiment for sweep in self.sweeps]
+
+    def select(self, only: str | None) -> list[CampaignSweep]:
+        """The sweeps ``--only NAME,...`` names (every sweep without it)."""
+        if not only:
+            return list(self.sweeps)
+        names = [name for name in only.split(",") if name]
+        by_name = {sweep.name: sweep for sweep in self.sweeps}
+        unknown = [name for name in names if name not in by_name]
+        if unknown or not names:
+            raise ConfigError(f"--only {only}: no sweep {', '.join(unknown) or '(none named)'} "
+                              f"in {self.path}; its sweeps: {', '.join(by_name)}")
+        return [sweep for sweep in self.sweeps if sweep.name in names]
 
 
 def load_campaign(name_or_path: str) -> Campaign:
@@ -233,3 +247,49 @@ class CampaignState:
         tmp = self.path.with_name(self.path.name + ".tmp")
         tmp.write_text(json.dumps({"finished": finished}, indent=1) + "\n")
         tmp.replace(self.path)
+
+
+class CampaignArchive:
+    """The finished sweeps' MLflow runs as text files beside the campaign's report
+    (``REPORT_DIR/runs/EXPERIMENT.jsonl``, ``tracking.archive``), written as each sweep
+    finishes. Committed with the report, they outlive the machine: ``--resume`` on a new one
+    (an empty store, no Ray storage) restores them into the store and counts their sweeps as
+    finished, so only the sweeps that had not finished run again."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+
+    def experiments(self, campaign: Campaign) -> list[str]:
+        from tracking.archive import archive_path
+
+        return [e for e in campaign.experiments if archive_path(self.folder, e).is_file()]
+
+    def sync(self, campaign: Campaign, finished: list[str], tracking_uri: str) -> list[str]:
+        """The campaign's finished sweeps: those the Ray state marks and those archived.
+        Archived sweeps the store lacks are restored into it; finished ones not yet archived
+        (finished before archives were kept) are archived now."""
+        from tracking.archive import archive_path, export_experiment, restore_experiment
+        from tracking.mlflow_logger import TrackingError, make_client
+
+        client = make_client(tracking_uri)
+        archived = self.experiments(campaign)
+        for experiment in archived:
+            if restore_experiment(client, archive_path(self.folder, experiment)):
+                print(f"campaign {campaign.name}: {experiment} restored into the store from "
+                      f"{archive_path(self.folder, experiment)}", flush=True)
+        for experiment in finished:
+            if experiment in campaign.experiments and experiment not in archived:
+                try:
+                    export_experiment(client, experiment, self.folder)
+                except TrackingError as error:  # the store lost it; Ray's state still counts
+                    print(f"campaign {campaign.name}: {experiment} not archived: {error}",
+                          file=sys.stderr, flush=True)
+        done = set(finished) | set(archived)
+        return [experiment for experiment in campaign.experiments if experiment in done]
+
+    def save(self, sweep: CampaignSweep, tracking_uri: str) -> Path:
+        """Archives a sweep that has just finished."""
+        from tracking.archive import export_experiment
+        from tracking.mlflow_logger import make_client
+
+        return export_experiment(make_client(tracking_uri), sweep.experiment, self.folder)

@@ -65,6 +65,8 @@ def main(argv: list[str] | None = None, trainable: Any = None) -> int:
             return run_campaign(args, trainable)
         if not args.suite:
             raise ConfigError("pass --suite SUITE (or --campaign NAME)")
+        if args.only:
+            raise ConfigError("--only picks sweeps of a campaign; pass --campaign NAME too")
         return run_sweep(args, trainable)
     except PreforlError as error:
         print(f"error: {error}", file=sys.stderr)
@@ -131,12 +133,13 @@ def run_sweep(args: argparse.Namespace, trainable: Any = None) -> int:
 def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
     """Every sweep of the campaign in order (finished ones skipped, a stopped one resumed),
     then one report over all of them."""
-    from sweeps.campaign import CampaignState, load_campaign
+    from sweeps.campaign import CampaignArchive, CampaignState, load_campaign
 
     if args.suite:
         raise ConfigError("--campaign runs the sweeps its file lists; drop --suite (and the "
                           "other sweep options) or drop --campaign")
     campaign = load_campaign(args.campaign)
+    selected = campaign.select(args.only)
     runs = []
     for sweep in campaign.sweeps:
         try:
@@ -150,29 +153,36 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
             setattr(sweep_args, name, getattr(args, name))
         runs.append((sweep, sweep_args, plan))
     if args.dry_run:
-        return _dry_run(args, [plan for _, _, plan in runs], campaign=campaign.name)
+        return _dry_run(args, [plan for sweep, _, plan in runs if sweep in selected],
+                        campaign=campaign.name)
     address = ray_address(args)
     if not address:
         check_datasets((plan.suite, plan.tasks) for _, _, plan in runs)
     storage = writable_folder(args.storage or "runs/ray", "--storage")
-    state = CampaignState(storage, campaign.name)
-    started = state.exists or any((storage / s.experiment).exists() for s in campaign.sweeps)
-    if args.resume and not started:
-        raise PreforlError(f"nothing to resume: campaign {campaign.name!r} has not started in "
-                           f"{storage}; drop --resume to start it")
-    if not args.resume and started:
-        raise PreforlError(f"campaign {campaign.name!r} has already started in {storage}; pass "
-                           f"--resume to continue it")
     reports = storage.parent / "reports"
     report_dir = writable_folder(args.report_dir or reports / campaign.name, "--report-dir")
+    state = CampaignState(storage, campaign.name)
+    archive = CampaignArchive(report_dir / "runs")
+    started = (state.exists or archive.experiments(campaign)
+               or any((storage / s.experiment).exists() for s in campaign.sweeps))
+    if args.resume and not started:
+        raise PreforlError(f"nothing to resume: campaign {campaign.name!r} has not started in "
+                           f"{storage} (nor left runs in {archive.folder}); drop --resume to "
+                           f"start it")
+    if not args.resume and started:
+        raise PreforlError(f"campaign {campaign.name!r} has already started in {storage} (or "
+                           f"{archive.folder}); pass --resume to continue it")
     tracking_uri = checked_tracking_uri(args)
+    finished = archive.sync(campaign, state.finished(), tracking_uri)
     start_ray(address, args.num_cpus)
-    status = 0
-    finished = state.finished()
+    status, ran = 0, []
     for number, (sweep, sweep_args, plan) in enumerate(runs, 1):
         heading = f"campaign {campaign.name}: sweep {number}/{len(runs)} {sweep.name}"
         if sweep.experiment in finished:
             print(f"{heading}: finished before, skipped", flush=True)
+            continue
+        if sweep not in selected:
+            print(f"{heading}: not in --only, left for a later run", flush=True)
             continue
         sweep_args.resume = (storage / sweep.experiment).exists()
         print(f"{heading} ({len(plan.trials)} trials{', resumed' if sweep_args.resume else ''})",
@@ -183,12 +193,21 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
         if code == INTERRUPTED:  # Ctrl-C stops the campaign, not just its sweep
             print(f"{heading}: stopped; continue the campaign with --resume", flush=True)
             return code
+        ran.append(sweep.experiment)
         if code == 0:
             state.mark_finished(sweep.experiment)
+            finished.append(sweep.experiment)
+            print(f"{heading}: its runs are kept in {archive.save(sweep, tracking_uri)}",
+                  flush=True)
         status = max(status, code)
+        # the campaign's report so far, after every sweep: a partial campaign, a partial report
+        write_report(tracking_uri, [s.experiment for s in campaign.sweeps
+                                    if s.experiment in finished + ran], report_dir)
     print("\n" + ui_lines(tracking_uri, campaign.experiments,
                           heading=f"campaign {campaign.name}'s experiments"))
-    write_report(tracking_uri, campaign.experiments, report_dir)
+    if not ran and finished:
+        write_report(tracking_uri, [s.experiment for s in campaign.sweeps
+                                    if s.experiment in finished], report_dir)
     return status
 
 
@@ -315,6 +334,9 @@ def parser(kind: type[argparse.ArgumentParser] = argparse.ArgumentParser
     p.add_argument("--suite", choices=list(SUITES), help="the suite to sweep")
     p.add_argument("--campaign", help="run a campaign instead: NAME of sweeps/campaigns/NAME.toml "
                                       "(paper, cpu) or a .toml path; --resume continues it")
+    p.add_argument("--only", help="with --campaign: run only these of its sweeps "
+                                  "(comma-separated names, run in the file's order); the rest "
+                                  "are left for a later --resume")
     p.add_argument("--dry-run", action="store_true",
                    help="print the trials, their count and an estimated wall time; run nothing")
     p.add_argument("--tasks", help="comma-separated tasks (default: all; quick: a few)")

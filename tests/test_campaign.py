@@ -1,8 +1,10 @@
 """Campaigns: a TOML list of sweeps run in order, resumed after a kill, refused when malformed,
 and estimated by --dry-run without starting anything."""
 
+import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -81,6 +83,17 @@ def test_a_bad_campaign_file_is_refused_naming_file_sweep_and_key(edit, fragment
     assert str(path) in err
     for fragment in fragments:
         assert fragment in err, err
+    assert not (tmp_path / "ray").exists()
+
+
+def test_only_names_sweeps_of_the_campaign(tmp_path, capsys):
+    path = write_campaign(tmp_path, TINY)
+    assert main(["--campaign", str(path), "--only", "first,third",
+                 "--storage", str(tmp_path / "ray")]) == 2
+    err = capsys.readouterr().err
+    assert f"--only first,third: no sweep third in {path}; its sweeps: first, second" in err
+    assert main(["--suite", "metaworld", "--only", "first"]) == 2
+    assert "--only picks sweeps of a campaign; pass --campaign NAME too" in capsys.readouterr().err
     assert not (tmp_path / "ray").exists()
 
 
@@ -218,3 +231,49 @@ def test_a_sweep_stopped_before_its_trials_ended_is_not_finished(local_ray, tmp_
         assert [name for name, _ in failed] == ["1"] and code == 1
         assert "FAILED 1: RuntimeError: crashed" in err and "unfinished" not in err
         assert all(r.metrics["step"] == 1 for r in grid if r.error is None)
+
+
+def test_a_campaign_on_a_new_machine_resumes_from_the_runs_its_report_folder_kept(tmp_path):
+    """The machine is lost after the first sweep (``--only first``): its MLflow store and Ray
+    storage go, the report folder (committed) stays. ``--resume`` restores the first sweep's
+    runs from the folder's archive, does not rerun it, and runs the second."""
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    env = driver_env(tmp_path)
+    path = write_campaign(tmp_path, TINY)
+    results = tmp_path / "results"
+    argv = [sys.executable, "sweeps/run.py", "--campaign", str(path), "--num-cpus", "2",
+            "--storage", str(tmp_path / "ray"), "--tracking-uri", uri, "--report-dir",
+            str(results)]
+    first = subprocess.run([*argv, "--only", "first"], cwd=ROOT, env=env, capture_output=True,
+                           text=True, timeout=600)
+    assert first.returncode == 0, first.stderr[-3000:]
+    assert "sweep 2/2 second: not in --only, left for a later run" in first.stdout
+    assert sorted(p.name for p in (results / "runs").iterdir()) == ["tiny-first.jsonl"]
+    assert "tiny-first" in (results / "report.md").read_text()
+    archived = [json.loads(line) for line in (results / "runs" / "tiny-first.jsonl")
+                .read_text().splitlines()]
+    scores = {r["run_name"]: r["metrics"]["eval/score"][-1][1] for r in archived[1:]
+              if "trial_key" in r["tags"]}
+    assert list(scores) == ["metaworld-button-press-bc-seed0"]
+
+    shutil.rmtree(tmp_path / "ray")
+    (tmp_path / "mlflow.db").unlink()
+    again = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert again.returncode == 2 and "pass --resume" in again.stderr  # the archive is a start
+    resumed = subprocess.run([*argv, "--resume"], cwd=ROOT, env=env, capture_output=True,
+                             text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "tiny-first restored into the store from" in resumed.stdout
+    assert "sweep 1/2 first: finished before, skipped" in resumed.stdout
+    assert "sweep 2/2 second (2 trials)" in resumed.stdout
+    client = MlflowClient(uri)
+    for experiment, trials in (("tiny-first", 1), ("tiny-second", 2)):
+        runs = client.search_runs([client.get_experiment_by_name(experiment).experiment_id])
+        kids = [r for r in runs if "trial_key" in r.data.tags]
+        assert len(kids) == trials and all(r.info.status == "FINISHED" for r in kids)
+        if experiment == "tiny-first":
+            assert {r.info.run_name: r.data.metrics["eval/score"] for r in kids} == scores
+    assert sorted(p.name for p in (results / "runs").iterdir()) == ["tiny-first.jsonl",
+                                                                     "tiny-second.jsonl"]
+    report = (results / "report.md").read_text()
+    assert "tiny-first" in report and "tiny-second" in report

@@ -1,0 +1,111 @@
+"""tracking.archive: an experiment's runs written to a text file and recreated in another store
+exactly (params, tags, every metric point, status, times, parent links), once."""
+
+import json
+import math
+
+import pytest
+from mlflow import MlflowClient
+from mlflow.entities import Metric, Param
+from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID
+
+from preforl.errors import PreforlError
+from tracking import schema
+from tracking.archive import archive_path, export_experiment, main, restore_experiment
+from tracking.mlflow_logger import experiment_id, make_client
+from tracking.results import load_runs
+
+
+def _sweep_store(uri):
+    """A sweep's record made by hand: a parent run, two finished trial runs (one logged a step
+    twice, as a resumed trial does, and a NaN loss) and a failed one."""
+    client = make_client(uri)
+    exp = experiment_id(client, "sweep-x")
+    client.set_experiment_tag(exp, "note", "made by hand")
+    parent = client.create_run(exp, run_name="sweep-x", tags={schema.SWEEP: "sweep-x"},
+                               start_time=1_000)
+    client.log_param(parent.info.run_id, "suite", "metaworld")
+    for i, status in enumerate(["FINISHED", "FINISHED", "FAILED"]):
+        tags = {schema.TRIAL_KEY: f"trial-{i}", MLFLOW_PARENT_RUN_ID: parent.info.run_id,
+                **schema.trial_tags(suite="metaworld", task="door-open", algo="preforl",
+                                    ablation="none", seed=i, profile="quick", swept=["sigma"],
+                                    git_commit="abc")}
+        run = client.create_run(exp, run_name=f"trial-{i}", tags=tags, start_time=2_000 + i)
+        rid = run.info.run_id
+        client.log_batch(rid, params=[Param("sigma", f"0.0{i + 1}"), Param("k", "100")])
+        points = [Metric(schema.SCORE, 10.0 * i + step, 5_000 + step, step) for step in (0, 10)]
+        points += [Metric(schema.SCORE, 99.0, 4_000, 10),  # an older write of step 10
+                   Metric("train/loss", math.nan if i == 1 else 0.5, 5_000, 10)]
+        client.log_batch(rid, metrics=points)
+        client.set_terminated(rid, status=status, end_time=9_000 + i)
+    client.set_terminated(parent.info.run_id, status="FINISHED", end_time=9_999)
+    return client
+
+
+def _portable(path):
+    """An archive's records with what a restore cannot keep (run ids) replaced by run names."""
+    lines = [json.loads(line) for line in path.read_text().splitlines()]
+    names = {r["run_id"]: r["run_name"] for r in lines[1:]}
+    for record in lines[1:]:
+        record.pop("run_id")
+        if MLFLOW_PARENT_RUN_ID in record["tags"]:
+            record["tags"][MLFLOW_PARENT_RUN_ID] = names[record["tags"][MLFLOW_PARENT_RUN_ID]]
+    return json.dumps(lines, sort_keys=True)
+
+
+def test_an_exported_experiment_is_restored_exactly_once(tmp_path):
+    source = _sweep_store(f"sqlite:///{tmp_path}/a.db")
+    path = export_experiment(source, "sweep-x", tmp_path / "runs")
+    assert path == archive_path(tmp_path / "runs", "sweep-x")
+    header, *records = [json.loads(line) for line in path.read_text().splitlines()]
+    assert header["experiment"] == "sweep-x" and header["tags"]["note"] == "made by hand"
+    assert [r["run_name"] for r in records] == ["sweep-x", "trial-0", "trial-1", "trial-2"]
+    # every point MLflow holds, the overwritten one too, so the restored store reads the same
+    assert records[1]["metrics"][schema.SCORE] == [[0, 0.0, 5_000], [10, 10.0, 5_010],
+                                                   [10, 99.0, 4_000]]
+    assert math.isnan(records[2]["metrics"]["train/loss"][0][1])
+
+    target = make_client(f"sqlite:///{tmp_path}/b.db")
+    assert restore_experiment(target, path) == "sweep-x"
+    assert restore_experiment(target, path) is None  # a second restore adds nothing
+    again = export_experiment(target, "sweep-x", tmp_path / "again")
+    assert _portable(again) == _portable(path)
+
+    restored = target.get_experiment_by_name("sweep-x")
+    assert restored.tags[schema.EXPERIMENT_KIND] == schema.TRAINING_KIND
+    runs = {r.info.run_name: r for r in target.search_runs([restored.experiment_id])}
+    assert len(runs) == 4
+    assert all(runs[f"trial-{i}"].data.tags[MLFLOW_PARENT_RUN_ID] == runs["sweep-x"].info.run_id
+               for i in range(3))
+    assert runs["trial-2"].info.status == "FAILED" and runs["trial-1"].info.end_time == 9_001
+
+    def results(client):
+        return [(r.task, r.seed, r.params, r.swept, r.score, r.curve)
+                for r in sorted(load_runs(client, ["sweep-x"]).results, key=lambda r: r.seed)]
+
+    # what the report reads: step 10's latest write (10.0 and 20.0, not the older 99.0)
+    assert results(target) == results(source)
+    assert [r[4] for r in results(target)] == [10.0, 20.0]
+
+
+def test_restore_refuses_a_damaged_file_and_the_cli_says_so(tmp_path, capsys):
+    _sweep_store(f"sqlite:///{tmp_path}/a.db")
+    uri_b = f"sqlite:///{tmp_path}/b.db"
+    assert main(["export", "--tracking-uri", f"sqlite:///{tmp_path}/a.db",
+                 "--experiment", "sweep-x", "--out", str(tmp_path / "runs")]) == 0
+    path = tmp_path / "runs" / "sweep-x.jsonl"
+    lines = path.read_text().splitlines()
+    orphan = tmp_path / "orphan.jsonl"
+    orphan.write_text("\n".join([lines[0], *lines[2:]]) + "\n")  # the parent run left out
+    with pytest.raises(PreforlError, match="names a parent run .* the file does not hold"):
+        restore_experiment(make_client(uri_b), orphan)
+    (tmp_path / "junk.jsonl").write_text("not json\n")
+    assert main(["restore", str(tmp_path / "junk.jsonl"), "--tracking-uri", uri_b]) == 2
+    assert "not an archive of tracking.archive" in capsys.readouterr().err
+    assert main(["export", "--tracking-uri", f"sqlite:///{tmp_path}/a.db",
+                 "--experiment", "nope", "--out", str(tmp_path)]) == 2
+    assert "no experiment 'nope'" in capsys.readouterr().err
+    assert main(["restore", str(path), "--tracking-uri", uri_b]) == 0
+    assert "restored sweep-x" in capsys.readouterr().out
+    client = MlflowClient(uri_b)
+    assert len(client.search_runs([client.get_experiment_by_name("sweep-x").experiment_id])) == 4
