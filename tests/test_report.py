@@ -130,6 +130,23 @@ def test_runs_with_different_swept_values_are_separate_columns(tmp_path):
         ("sigma=0.01", "BC", 1.0), ("sigma=0.05", "BC", 0.0)]
 
 
+def test_a_fixed_hyperparameter_that_differs_between_sweeps_is_a_separate_setting(tmp_path):
+    """BC fixed to policy=gaussian by one sweep (--set) beside the main table's BC: its own
+    column, and PREFORL is compared with the BC of its own setting, not a pool of both."""
+    s = Store(tmp_path)
+    for seed in range(2):
+        s.add("metaworld", "hammer", "preforl", seed, [80.0], policy="fixed_var", k=100)
+        s.add("metaworld", "hammer", "bc", seed, [70.0], policy="fixed_var", k=100)
+        s.add("metaworld", "hammer", "bc", seed, [90.0], policy="gaussian", k=100)
+    report = build_report(s.uri, [s.experiment], tmp_path / "out", log_to_mlflow=False)
+    markdown = report.markdown.read_text()
+    assert ("| PREFORL [policy=fixed_var] (ours) | PREFORL (paper) | BC [policy=fixed_var] (ours) "
+            "| BC [policy=gaussian] (ours) | BC (paper) |") in markdown
+    assert "| 70.0 ± 0.0 (2) | **90.0 ± 0.0** (2) |" in markdown  # never 80.0 ± 11.5 (4)
+    assert [(c.setting, c.baseline, c.baseline_runs, c.improvement[0])
+            for c in report.comparisons] == [("policy=fixed_var", "BC", 2, 1.0)]
+
+
 def test_comparisons_hand_computed(store, tmp_path):
     report = build_report(store.uri, [store.experiment], tmp_path / "out", log_to_mlflow=False)
     (comparison,) = report.comparisons

@@ -33,9 +33,8 @@ from pathlib import Path
 import numpy as np
 
 from preforl.catalog import get_spec
-from tracking import schema
 from tracking.paper import table_cells
-from tracking.results import RunResult
+from tracking.results import NOT_SETTINGS, RunResult
 from tracking.stats import iqm, probability_of_improvement_ci, stratified_bootstrap_ci
 from tracking.tables import PAPER_NAMES
 from tracking.verdicts import Effect, Verdict, bootstrap_effect, equivalence, superiority, welch_difference
@@ -44,9 +43,6 @@ __all__ = ["PAPER_CLAIMS", "Claim", "ClaimRow", "Claims", "Contrast", "Setting",
            "load_claims"]
 
 PAPER_CLAIMS = Path(__file__).with_name("paper_claims.csv")
-# params that may differ between compared runs: not part of a run's setting
-IGNORED = frozenset({"algo", schema.SEED, schema.DATASET_ID, "eval_every", "log_every",
-                     "checkpoint_every", "encoder_chunk"})
 SYMBOLS = {"sigma": "σ", "lam": "λ"}
 
 
@@ -225,7 +221,7 @@ def _contrasts(claim: Claim, runs: list[RunResult]) -> list[Contrast]:
 
 def _setting_key(claim: Claim, run: RunResult) -> tuple[str, str, tuple[tuple[str, str], ...]]:
     params = tuple(sorted((k, v) for k, v in run.params.items()
-                          if k not in IGNORED and k != claim.param))
+                          if k not in NOT_SETTINGS and k != claim.param))
     return run.suite, run.profile, params
 
 

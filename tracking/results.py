@@ -9,7 +9,7 @@ used, so a partial sweep gives partial tables.
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from mlflow import MlflowClient
 from mlflow.entities import Run, ViewType
@@ -30,7 +30,9 @@ class RunResult:
     ablation: str
     seed: int
     params: dict[str, str]
-    swept: dict[str, str]  # the hyperparameters the sweep varied, with this run's values
+    # the hyperparameters the sweep varied, with this run's values, and those fixed differently
+    # by other sweeps of the same suite, profile and ablation (``--set policy=gaussian``)
+    swept: dict[str, str]
     score: float  # eval/score at the last evaluated step
     curve: tuple[tuple[int, float], ...]  # (step, eval/score), steps increasing
     profile: str = ""  # the trial's profile tag (paper | quick); "" when the run has none
@@ -91,7 +93,34 @@ def load_runs(client: MlflowClient, experiments: list[str]) -> LoadedRuns:
                 algo=tags["algo"], ablation=tags["ablation"], seed=int(tags.get(schema.SEED, -1)),
                 params=dict(run.data.params), swept=_swept(tags, run.data.params),
                 score=curve[-1][1], curve=curve, profile=tags.get(schema.PROFILE, "")))
+    loaded.results = _with_fixed_settings(loaded.results)
     return loaded
+
+
+# params that are not part of what a run measures (nor differ between runs of one setting)
+NOT_SETTINGS = frozenset({"algo", schema.SEED, schema.DATASET_ID, "eval_every", "log_every",
+                          "checkpoint_every", "encoder_chunk"})
+
+
+def _with_fixed_settings(results: list[RunResult]) -> list[RunResult]:
+    """Runs of one algorithm (suite, profile, ablation) that differ in a hyperparameter their
+    sweep fixed rather than swept (BC with ``--set policy=gaussian`` beside the main table's BC,
+    image runs beside state runs) are different settings, never pooled: every run of the group
+    gets that hyperparameter into ``swept``, after the swept ones, so tables, comparisons and
+    figures tell them apart (and compare PREFORL with the baseline of its own setting)."""
+    groups: dict[tuple[str, str, str], list[RunResult]] = {}
+    for run in results:
+        groups.setdefault((run.suite, run.profile, run.ablation), []).append(run)
+    extra: dict[tuple[str, str, str], list[str]] = {}
+    for key, runs in groups.items():
+        names = sorted({n for r in runs for n in r.params} - NOT_SETTINGS)
+        extra[key] = [n for n in names if any(
+            len({r.params.get(n) for r in runs if r.algo == algo and n not in r.swept}) > 1
+            for algo in {r.algo for r in runs})]
+    return [replace(run, swept={**run.swept, **{n: run.params.get(n, "?") for n in
+                                                extra[(run.suite, run.profile, run.ablation)]
+                                                if n not in run.swept}})
+            if extra[(run.suite, run.profile, run.ablation)] else run for run in results]
 
 
 def _swept(tags: dict[str, str], params: dict[str, str]) -> dict[str, str]:
