@@ -250,41 +250,46 @@ class CampaignState:
 
 
 class CampaignArchive:
-    """The finished sweeps' MLflow runs as text files beside the campaign's report
-    (``REPORT_DIR/runs/EXPERIMENT.jsonl``, ``tracking.archive``), written as each sweep
-    finishes. Committed with the report, they outlive the machine: ``--resume`` on a new one
-    (an empty store, no Ray storage) restores them into the store and counts their sweeps as
-    finished, so only the sweeps that had not finished run again."""
+    """The sweeps' MLflow runs as text files beside the campaign's report
+    (``REPORT_DIR/runs/EXPERIMENT.jsonl``, ``tracking.archive``): rewritten as each trial ends
+    (the sweep caught while it runs) and when the sweep finishes (complete). Committed with the
+    report, they outlive the machine: ``--resume`` on a new one (an empty store, no Ray
+    storage) restores them into the store, counts the complete ones as finished sweeps, and
+    runs of the others only the trials that had not finished."""
 
-    def __init__(self, folder: Path) -> None:
-        self.folder = folder
+    def __init__(self, report_dir: Path) -> None:
+        from tracking.archive import archive_folder
 
-    def experiments(self, campaign: Campaign) -> list[str]:
-        from tracking.archive import archive_path
+        self.folder = archive_folder(report_dir)
 
-        return [e for e in campaign.experiments if archive_path(self.folder, e).is_file()]
+    def experiments(self, campaign: Campaign, *, complete: bool = False) -> list[str]:
+        """The campaign's archived experiments (only the finished sweeps' if ``complete``)."""
+        from tracking.archive import archive_is_complete, archive_path
+
+        return [e for e in campaign.experiments if archive_path(self.folder, e).is_file()
+                and (not complete or archive_is_complete(archive_path(self.folder, e)))]
 
     def sync(self, campaign: Campaign, finished: list[str], tracking_uri: str) -> list[str]:
-        """The campaign's finished sweeps: those the Ray state marks and those archived.
-        Archived sweeps the store lacks are restored into it; finished ones not yet archived
-        (finished before archives were kept) are archived now."""
+        """The campaign's finished sweeps: those the Ray state marks and those archived
+        complete. Archived sweeps the store lacks are restored into it; finished ones not yet
+        archived complete (finished before archives were kept) are archived now."""
         from tracking.archive import archive_path, export_experiment, restore_experiment
         from tracking.mlflow_logger import TrackingError, make_client
 
         client = make_client(tracking_uri)
-        archived = self.experiments(campaign)
-        for experiment in archived:
+        for experiment in self.experiments(campaign):
             if restore_experiment(client, archive_path(self.folder, experiment)):
                 print(f"campaign {campaign.name}: {experiment} restored into the store from "
                       f"{archive_path(self.folder, experiment)}", flush=True)
+        complete = self.experiments(campaign, complete=True)
         for experiment in finished:
-            if experiment in campaign.experiments and experiment not in archived:
+            if experiment in campaign.experiments and experiment not in complete:
                 try:
-                    export_experiment(client, experiment, self.folder)
+                    export_experiment(client, experiment, self.folder, complete=True)
                 except TrackingError as error:  # the store lost it; Ray's state still counts
                     print(f"campaign {campaign.name}: {experiment} not archived: {error}",
                           file=sys.stderr, flush=True)
-        done = set(finished) | set(archived)
+        done = set(finished) | set(complete)
         return [experiment for experiment in campaign.experiments if experiment in done]
 
     def save(self, sweep: CampaignSweep, tracking_uri: str) -> Path:
@@ -292,4 +297,5 @@ class CampaignArchive:
         from tracking.archive import export_experiment
         from tracking.mlflow_logger import make_client
 
-        return export_experiment(make_client(tracking_uri), sweep.experiment, self.folder)
+        return export_experiment(make_client(tracking_uri), sweep.experiment, self.folder,
+                                 complete=True)

@@ -30,13 +30,15 @@ def sweep_callback(args: argparse.Namespace, plan: SweepPlan, storage: Path, rep
     """The callback that logs the sweep to MLflow: its parent run (the sweep's settings as
     params, ``sweep_description`` as its description) and one child run per trial."""
     from sweeps.mlflow_callback import MlflowSweepCallback
+    from tracking.archive import archive_folder
 
     trials = plan.trials
     return MlflowSweepCallback(tracking_uri, plan.experiment, plan.experiment, {
         "suite": plan.suite.name, "ablation": args.ablation, "profile": args.profile,
         "trials": len(trials), "algos": ",".join(sorted({t.algo for t in trials})),
         "tasks": ",".join(sorted({t.task for t in trials})), "storage": str(storage)},
-        description=sweep_description(plan, args, report_dir, tracking_uri, campaign))
+        description=sweep_description(plan, args, report_dir, tracking_uri, campaign),
+        archive=archive_folder(campaign[2]) if campaign is not None else None)
 
 
 def sweep_description(plan: SweepPlan, args: argparse.Namespace, report_dir: Path,

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import tempfile
 import time
 from collections.abc import Iterable
@@ -50,19 +51,23 @@ if TYPE_CHECKING:
 
 
 # Attributes a sweep's pickled callback may lack (added after it was saved), with their defaults.
-CALLBACK_DEFAULTS: dict[str, Any] = {"description": "", "outage_timeout": 600.0}
+log = logging.getLogger(__name__)
+CALLBACK_DEFAULTS: dict[str, Any] = {"description": "", "outage_timeout": 600.0, "archive": None}
 
 
 class MlflowSweepCallback(tune.Callback):
     def __init__(self, tracking_uri: str, experiment: str, sweep: str,
                  sweep_params: dict[str, Any], outage_timeout: float = 600.0,
-                 description: str = "") -> None:
-        """``description``: the parent run's, shown on its page in the MLflow UI (markdown)."""
+                 description: str = "", archive: Path | None = None) -> None:
+        """``description``: the parent run's, shown on its page in the MLflow UI (markdown).
+        ``archive``: a campaign's archive folder (``tracking.archive``), where the sweep's runs
+        are written again each time a trial ends, so a lost machine loses no finished trial."""
         self.tracking_uri = tracking_uri
         self.experiment = experiment
         self.sweep = sweep
         self.sweep_params = sweep_params
         self.description = description
+        self.archive = archive
         self.outage_timeout = outage_timeout
         self._runs: dict[str, MlflowLogger] = {}
         self._parent: MlflowLogger | None = None
@@ -118,6 +123,8 @@ class MlflowSweepCallback(tune.Callback):
 
     def on_trial_complete(self, iteration: int, trials: list, trial, **info) -> None:
         self._outbox.put(partial(self._log_completion, trial, trial.checkpoint))
+        if self.archive is not None:
+            self._outbox.put(self._archive_progress)
 
     def on_trial_error(self, iteration: int, trials: list, trial, **info) -> None:
         self._outbox.put(partial(self._log_error, trial, error_text(trial)))
@@ -179,6 +186,15 @@ class MlflowSweepCallback(tune.Callback):
             with tempfile.TemporaryDirectory() as folder:
                 run.log_artifact(checkpoint.to_directory(folder), schema.ARTIFACT_CHECKPOINT)
         run.finish("FINISHED")
+
+    def _archive_progress(self) -> None:
+        from tracking.archive import export_experiment
+
+        try:
+            export_experiment(self.parent.client, self.experiment, cast(Path, self.archive))
+        except OSError as error:  # the sweep goes on; its runs are in the store
+            log.warning("could not write the archive of %s in %s (%s)", self.experiment,
+                        self.archive, error)
 
     def _log_error(self, trial, error: str) -> None:
         run = self.child(trial)

@@ -162,7 +162,7 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
     reports = storage.parent / "reports"
     report_dir = writable_folder(args.report_dir or reports / campaign.name, "--report-dir")
     state = CampaignState(storage, campaign.name)
-    archive = CampaignArchive(report_dir / "runs")
+    archive = CampaignArchive(report_dir)
     started = (state.exists or archive.experiments(campaign)
                or any((storage / s.experiment).exists() for s in campaign.sweeps))
     if args.resume and not started:
@@ -185,6 +185,13 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
             print(f"{heading}: not in --only, left for a later run", flush=True)
             continue
         sweep_args.resume = (storage / sweep.experiment).exists()
+        if not sweep_args.resume and plan.search is None:  # a sweep restored from its archive
+            plan = _without_finished_trials(plan, tracking_uri, heading)
+            if not plan.trials:
+                state.mark_finished(sweep.experiment)
+                finished.append(sweep.experiment)
+                archive.save(sweep, tracking_uri)
+                continue
         print(f"{heading} ({len(plan.trials)} trials{', resumed' if sweep_args.resume else ''})",
               flush=True)
         sweep_reports = writable_folder(reports / sweep.experiment, "--report-dir")
@@ -209,6 +216,22 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
         write_report(tracking_uri, [s.experiment for s in campaign.sweeps
                                     if s.experiment in finished], report_dir)
     return status
+
+
+def _without_finished_trials(plan: SweepPlan, tracking_uri: str, heading: str) -> SweepPlan:
+    """The sweep minus the trials whose runs the store holds FINISHED (restored from a
+    campaign's archive of a sweep that was running when its machine was lost)."""
+    from dataclasses import replace
+
+    from tracking.archive import finished_trials
+    from tracking.mlflow_logger import make_client
+
+    done = finished_trials(make_client(tracking_uri), plan.experiment)
+    left = [trial for trial in plan.trials if trial.key not in done]
+    if len(left) < len(plan.trials):
+        print(f"{heading}: {len(plan.trials) - len(left)} of its {len(plan.trials)} trials "
+              f"finished before (their runs are in the store), {len(left)} to run", flush=True)
+    return replace(plan, trials=left)
 
 
 def _dry_run(args: argparse.Namespace, plans: list[SweepPlan], campaign: str | None = None

@@ -11,7 +11,14 @@ from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID
 
 from preforl.errors import PreforlError
 from tracking import schema
-from tracking.archive import archive_path, export_experiment, main, restore_experiment
+from tracking.archive import (
+    archive_is_complete,
+    archive_path,
+    export_experiment,
+    finished_trials,
+    main,
+    restore_experiment,
+)
 from tracking.mlflow_logger import experiment_id, make_client
 from tracking.results import load_runs
 
@@ -55,8 +62,8 @@ def _portable(path):
 
 def test_an_exported_experiment_is_restored_exactly_once(tmp_path):
     source = _sweep_store(f"sqlite:///{tmp_path}/a.db")
-    path = export_experiment(source, "sweep-x", tmp_path / "runs")
-    assert path == archive_path(tmp_path / "runs", "sweep-x")
+    path = export_experiment(source, "sweep-x", tmp_path / "runs", complete=True)
+    assert path == archive_path(tmp_path / "runs", "sweep-x") and archive_is_complete(path)
     header, *records = [json.loads(line) for line in path.read_text().splitlines()]
     assert header["experiment"] == "sweep-x" and header["tags"]["note"] == "made by hand"
     assert [r["run_name"] for r in records] == ["sweep-x", "trial-0", "trial-1", "trial-2"]
@@ -68,7 +75,7 @@ def test_an_exported_experiment_is_restored_exactly_once(tmp_path):
     target = make_client(f"sqlite:///{tmp_path}/b.db")
     assert restore_experiment(target, path) == "sweep-x"
     assert restore_experiment(target, path) is None  # a second restore adds nothing
-    again = export_experiment(target, "sweep-x", tmp_path / "again")
+    again = export_experiment(target, "sweep-x", tmp_path / "again", complete=True)
     assert _portable(again) == _portable(path)
 
     restored = target.get_experiment_by_name("sweep-x")
@@ -88,10 +95,24 @@ def test_an_exported_experiment_is_restored_exactly_once(tmp_path):
     assert [r[4] for r in results(target)] == [10.0, 20.0]
 
 
+def test_a_sweep_caught_while_it_ran_restores_only_its_finished_trials(tmp_path):
+    """Its other trials run again from the start, so their runs are not brought back."""
+    source = _sweep_store(f"sqlite:///{tmp_path}/a.db")
+    path = export_experiment(source, "sweep-x", tmp_path / "runs")  # complete=False
+    assert not archive_is_complete(path)
+    target = make_client(f"sqlite:///{tmp_path}/b.db")
+    assert restore_experiment(target, path) == "sweep-x"
+    runs = target.search_runs([target.get_experiment_by_name("sweep-x").experiment_id])
+    assert sorted(r.info.run_name for r in runs) == ["sweep-x", "trial-0", "trial-1"]
+    assert finished_trials(target, "sweep-x") == {"trial-0", "trial-1"}
+    assert finished_trials(source, "sweep-x") == {"trial-0", "trial-1"}  # not the failed one
+    assert finished_trials(target, "no-such-sweep") == set()
+
+
 def test_restore_refuses_a_damaged_file_and_the_cli_says_so(tmp_path, capsys):
     _sweep_store(f"sqlite:///{tmp_path}/a.db")
     uri_b = f"sqlite:///{tmp_path}/b.db"
-    assert main(["export", "--tracking-uri", f"sqlite:///{tmp_path}/a.db",
+    assert main(["export", "--tracking-uri", f"sqlite:///{tmp_path}/a.db", "--complete",
                  "--experiment", "sweep-x", "--out", str(tmp_path / "runs")]) == 0
     path = tmp_path / "runs" / "sweep-x.jsonl"
     lines = path.read_text().splitlines()

@@ -234,14 +234,16 @@ def test_a_sweep_stopped_before_its_trials_ended_is_not_finished(local_ray, tmp_
 
 
 def test_a_campaign_on_a_new_machine_resumes_from_the_runs_its_report_folder_kept(tmp_path):
-    """The machine is lost after the first sweep (``--only first``): its MLflow store and Ray
-    storage go, the report folder (committed) stays. ``--resume`` restores the first sweep's
-    runs from the folder's archive, does not rerun it, and runs the second."""
+    """The first sweep runs alone (``--only first``); the machine is lost while the second
+    runs, after its first trial ended: the MLflow store and Ray storage go, the report folder
+    (committed) stays. ``--resume`` restores both sweeps' runs from the folder's archive,
+    skips the first sweep, and of the second runs only the trial that had not finished."""
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     env = driver_env(tmp_path)
-    path = write_campaign(tmp_path, TINY)
+    head, _, tail = TINY.rpartition(TINY_SET)  # the second sweep's trials run long enough
+    path = write_campaign(tmp_path, head + TINY_SET.replace("steps = 30", "steps = 300") + tail)
     results = tmp_path / "results"
-    argv = [sys.executable, "sweeps/run.py", "--campaign", str(path), "--num-cpus", "2",
+    argv = [sys.executable, "sweeps/run.py", "--campaign", str(path), "--num-cpus", "1",
             "--storage", str(tmp_path / "ray"), "--tracking-uri", uri, "--report-dir",
             str(results)]
     first = subprocess.run([*argv, "--only", "first"], cwd=ROOT, env=env, capture_output=True,
@@ -250,11 +252,16 @@ def test_a_campaign_on_a_new_machine_resumes_from_the_runs_its_report_folder_kep
     assert "sweep 2/2 second: not in --only, left for a later run" in first.stdout
     assert sorted(p.name for p in (results / "runs").iterdir()) == ["tiny-first.jsonl"]
     assert "tiny-first" in (results / "report.md").read_text()
-    archived = [json.loads(line) for line in (results / "runs" / "tiny-first.jsonl")
-                .read_text().splitlines()]
-    scores = {r["run_name"]: r["metrics"]["eval/score"][-1][1] for r in archived[1:]
-              if "trial_key" in r["tags"]}
-    assert list(scores) == ["metaworld-button-press-bc-seed0"]
+    # one trial at a time: the second sweep's archive appears when its first trial ends
+    start_and_stop([*argv, "--resume"], env, results / "runs", "tiny-second.jsonl")
+    caught = [json.loads(line) for line in (results / "runs" / "tiny-second.jsonl")
+              .read_text().splitlines()]
+    assert caught[0]["complete"] is False
+    done = [r["run_name"] for r in caught[1:] if "trial_key" in r["tags"]
+            and r["status"] == "FINISHED"]
+    assert len(done) == 1
+    scores = {r["run_name"]: r["metrics"]["eval/score"][-1][1]
+              for r in caught[1:] if r["run_name"] in done}
 
     shutil.rmtree(tmp_path / "ray")
     (tmp_path / "mlflow.db").unlink()
@@ -263,17 +270,22 @@ def test_a_campaign_on_a_new_machine_resumes_from_the_runs_its_report_folder_kep
     resumed = subprocess.run([*argv, "--resume"], cwd=ROOT, env=env, capture_output=True,
                              text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
-    assert "tiny-first restored into the store from" in resumed.stdout
+    for experiment in ("tiny-first", "tiny-second"):
+        assert f"{experiment} restored into the store from" in resumed.stdout
     assert "sweep 1/2 first: finished before, skipped" in resumed.stdout
-    assert "sweep 2/2 second (2 trials)" in resumed.stdout
+    assert ("sweep 2/2 second: 1 of its 2 trials finished before (their runs are in the "
+            "store), 1 to run") in resumed.stdout
+    assert "sweep 2/2 second (1 trials)" in resumed.stdout
     client = MlflowClient(uri)
     for experiment, trials in (("tiny-first", 1), ("tiny-second", 2)):
         runs = client.search_runs([client.get_experiment_by_name(experiment).experiment_id])
         kids = [r for r in runs if "trial_key" in r.data.tags]
         assert len(kids) == trials and all(r.info.status == "FINISHED" for r in kids)
-        if experiment == "tiny-first":
-            assert {r.info.run_name: r.data.metrics["eval/score"] for r in kids} == scores
-    assert sorted(p.name for p in (results / "runs").iterdir()) == ["tiny-first.jsonl",
-                                                                     "tiny-second.jsonl"]
+        if experiment == "tiny-second":  # the restored trial was not trained again
+            assert {r.info.run_name: r.data.metrics["eval/score"] for r in kids
+                    if r.info.run_name in scores} == scores
+    for name in ("tiny-first", "tiny-second"):
+        header = json.loads((results / "runs" / f"{name}.jsonl").read_text().splitlines()[0])
+        assert header["complete"] is True
     report = (results / "report.md").read_text()
     assert "tiny-first" in report and "tiny-second" in report

@@ -10,7 +10,7 @@ the report rebuilt from the restored store is the report of the original. Artifa
 rebuilt from the runs, and a checkpoint is for resuming a trial, which a finished sweep no
 longer needs.
 
-    python -m tracking.archive export --tracking-uri URI --experiment NAME --out DIR
+    python -m tracking.archive export --tracking-uri URI --experiment NAME --out DIR [--complete]
     python -m tracking.archive restore DIR/NAME.jsonl --tracking-uri URI
 """
 
@@ -27,13 +27,29 @@ from mlflow.entities import Metric, Param, Run, ViewType
 from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
 
 from preforl.errors import PreforlError
+from tracking import schema
 from tracking.mlflow_logger import DEFAULT_TRACKING_URI, TrackingError, experiment_id, make_client
 
-__all__ = ["FORMAT", "archive_path", "export_experiment", "restore_experiment"]
+__all__ = ["FORMAT", "archive_folder", "archive_is_complete", "archive_path",
+           "export_experiment", "finished_trials", "restore_experiment"]
 
 FORMAT = 1  # the file's layout version, in its first line
 _METRICS_PER_BATCH = 900  # MLflow takes at most 1000 metrics, 100 params, 100 tags per batch
 _PER_BATCH = 100
+
+
+def archive_folder(report_dir: Path) -> Path:
+    """Where a campaign keeps its sweeps' archives: beside its report, to be committed with it."""
+    return report_dir / "runs"
+
+
+def finished_trials(client: MlflowClient, experiment: str) -> set[str]:
+    """The trial keys (``schema.TRIAL_KEY``) of an experiment's FINISHED trial runs."""
+    found = client.get_experiment_by_name(experiment)
+    if found is None:
+        return set()
+    return {run.data.tags[schema.TRIAL_KEY] for run in _all_runs(client, found.experiment_id)
+            if run.info.status == "FINISHED" and schema.TRIAL_KEY in run.data.tags}
 
 
 def archive_path(folder: Path, experiment: str) -> Path:
@@ -41,10 +57,12 @@ def archive_path(folder: Path, experiment: str) -> Path:
     return folder / f"{experiment}.jsonl"
 
 
-def export_experiment(client: MlflowClient, experiment: str, folder: Path) -> Path:
+def export_experiment(client: MlflowClient, experiment: str, folder: Path, *,
+                      complete: bool = False) -> Path:
     """Writes every run of ``experiment`` to ``folder/EXPERIMENT.jsonl`` (replaced atomically):
     a first line naming the experiment and its tags, then one line per run, ordered by start
-    time and name so that exporting the same runs twice gives the same file."""
+    time and name so that exporting the same runs twice gives the same file. ``complete``: the
+    sweep has finished (a campaign's archive of a sweep still running says False)."""
     found = client.get_experiment_by_name(experiment)
     if found is None:
         raise TrackingError(f"no experiment {experiment!r} at "
@@ -52,7 +70,8 @@ def export_experiment(client: MlflowClient, experiment: str, folder: Path) -> Pa
     runs = _all_runs(client, found.experiment_id)
     runs.sort(key=lambda run: (run.info.start_time or 0, run.info.run_name or "",
                                run.info.run_id))
-    lines = [{"format": FORMAT, "experiment": experiment, "tags": dict(found.tags)}]
+    lines = [{"format": FORMAT, "experiment": experiment, "complete": complete,
+              "tags": dict(found.tags)}]
     lines += [_run_record(client, run) for run in runs]
     path = archive_path(folder, experiment)
     folder.mkdir(parents=True, exist_ok=True)
@@ -62,11 +81,20 @@ def export_experiment(client: MlflowClient, experiment: str, folder: Path) -> Pa
     return path
 
 
+def archive_is_complete(path: Path) -> bool:
+    """Whether the archive holds a finished sweep (not one caught while it ran)."""
+    return bool(_read(path)[0].get("complete"))
+
+
 def restore_experiment(client: MlflowClient, path: Path) -> str | None:
     """Recreates the experiment of an archive file with its runs, and returns its name; None
     (and nothing written) when the store already holds runs in an experiment of that name, so
-    restoring twice never doubles a run."""
+    restoring twice never doubles a run. Of a sweep caught while it ran (not ``complete``),
+    only the parent runs and the finished trial runs are restored: the others start over."""
     header, records = _read(path)
+    if not header.get("complete"):
+        records = [r for r in records
+                   if MLFLOW_PARENT_RUN_ID not in r["tags"] or r["status"] == "FINISHED"]
     name = header["experiment"]
     existing = client.get_experiment_by_name(name)
     if existing is not None and _all_runs(client, existing.experiment_id, limit=1):
@@ -150,6 +178,10 @@ def parser() -> argparse.ArgumentParser:
     export.add_argument("--experiment", action="append", required=True,
                         help="an MLflow experiment (a sweep's name); repeat for several")
     export.add_argument("--out", required=True, help="folder for the .jsonl files")
+    export.add_argument("--complete", action="store_true",
+                        help="the sweeps have finished: a restore brings back every run, and a "
+                             "campaign counts them finished (without it: only their finished "
+                             "trial runs, and a campaign runs the rest)")
     restore = commands.add_parser("restore", help="recreate archived experiments in a store")
     restore.add_argument("files", nargs="+", type=Path, help="NAME.jsonl files")
     restore.add_argument("--tracking-uri", default=DEFAULT_TRACKING_URI)
@@ -162,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "export":
             client = make_client(args.tracking_uri, must_exist=True)
             for name in args.experiment:
-                print(export_experiment(client, name, Path(args.out)))
+                print(export_experiment(client, name, Path(args.out), complete=args.complete))
         else:
             client = make_client(args.tracking_uri)
             for path in args.files:
