@@ -147,6 +147,27 @@ def test_runs_in_different_settings_are_never_pooled():
     assert full.differs[0] == "suite metaworld-full-demos (paper: metaworld)"
 
 
+def test_a_compound_claim_compares_a_pair_that_differs_in_two_params():
+    """bc-metaworld-gaussian: PREFORL in its default form against BC as a learned-variance
+    Gaussian, runs whose settings differ in algo and policy; BC's default form is left out."""
+    runs = [run("hammer", "preforl", s, 90.0 + s) for s in range(3)]
+    runs += [run("hammer", "bc", s, 95.0 + s) for s in range(3)]
+    runs += [run("hammer", "bc", s, 50.0 + s, policy="gaussian") for s in range(3)]
+    runs += [run("hammer", "preforl", s, 10.0, policy="gaussian") for s in range(3)]
+    (claim,) = [c for c in load_claims() if c.id == "bc-metaworld-gaussian"]
+    assert claim.names == ("algo", "policy") and claim.parts("bc+gaussian") == {
+        "algo": "bc", "policy": "gaussian"}
+    claims = build_claims(runs, [claim], reps=200)
+    (contrast,) = claims.contrasts
+    assert [r.score for r in contrast.a["hammer"]] == [90.0, 91.0, 92.0]
+    assert [r.score for r in contrast.b["hammer"]] == [50.0, 51.0, 52.0]
+    (row,) = claims.rows
+    assert row.comparison == "PREFORL (policy=fixed_var) vs BC (policy=gaussian)"
+    assert row.outcome == "reproduced" and row.effect.point == pytest.approx(40.0)
+    assert row.paper_effect == pytest.approx(98.7 - 93.3)  # the paper's own PREFORL - BC
+    assert "no runs of both" in build_claims(runs[:6], [claim], reps=200).rows[0].setting
+
+
 def test_performance_profile_and_iqm_curve_by_hand():
     scores = {"a": [1.0, 2.0, 3.0, 4.0], "b": [10.0, 20.0]}
     fraction, low, high = performance_profile(scores, [0.0, 2.5, 15.0, 25.0], reps=200)
@@ -216,5 +237,6 @@ def test_report_claims_section(claims_store, tmp_path):
     assert "| no runs |" not in markdown and "no runs</td>" not in page
     idle = next(line for line in markdown.splitlines() if line.startswith("No run of these"))
     assert "sigma-large (Figure 4 (left))" in idle and "cpl-metaworld (Table 8)" in idle
-    assert "bc-metaworld" not in idle and "lambda" not in idle.replace("(", " ").split()
+    named = idle.replace("(", " ").replace(",", " ").split()
+    assert "bc-metaworld" not in named and "lambda" not in named
     assert "- **sigma-large**" not in markdown and "- **bc-metaworld**" in markdown

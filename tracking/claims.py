@@ -70,7 +70,19 @@ class Claim:
         """(A values, B values) compared: one pair, or one per value of A (equivalence)."""
         return [((v,), self.b) for v in self.a] if self.kind == "equivalence" else [(self.a, self.b)]
 
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The compared params: ``algo``, a hyperparameter, or several joined by ``+``
+        (``algo+policy``: each value names them all, ``bc+gaussian``)."""
+        return tuple(self.param.split("+"))
+
+    def parts(self, value: str) -> dict[str, str]:
+        """One side's value as {param: value} (``bc+gaussian`` -> algo bc, policy gaussian)."""
+        return dict(zip(self.names, value.split("+"), strict=True))
+
     def label(self, values: Sequence[str]) -> str:
+        if len(self.names) > 1:
+            return " + ".join(_compound_label(self.parts(v)) for v in values)
         if self.param == "algo":
             return " + ".join(PAPER_NAMES.get(v, v) for v in values)
         name = SYMBOLS.get(self.param, self.param)
@@ -191,8 +203,9 @@ def build_claims(results: Iterable[RunResult], claims: Sequence[Claim] | None = 
 def _claim_runs(claim: Claim, results: list[RunResult]) -> list[RunResult]:
     runs = [r for r in results if r.ablation == claim.ablation
             and (claim.any_suite or _of_suite(r.suite, claim.suite))]
-    if claim.param != "algo":
-        runs = [r for r in runs if r.algo == "preforl" and claim.param in r.params]
+    if "algo" not in claim.names:
+        runs = [r for r in runs if r.algo == "preforl"
+                and all(name in r.params for name in claim.names)]
     return runs
 
 
@@ -221,7 +234,7 @@ def _contrasts(claim: Claim, runs: list[RunResult]) -> list[Contrast]:
 
 def _setting_key(claim: Claim, run: RunResult) -> tuple[str, str, tuple[tuple[str, str], ...]]:
     params = tuple(sorted((k, v) for k, v in run.params.items()
-                          if k not in NOT_SETTINGS and k != claim.param))
+                          if k not in NOT_SETTINGS and k not in claim.names))
     return run.suite, run.profile, params
 
 
@@ -245,8 +258,22 @@ def _by_task(runs: list[RunResult], order: Sequence[str]) -> dict[str, list[RunR
 
 
 def _matches(claim: Claim, run: RunResult, values: Sequence[str]) -> bool:
-    got = run.algo if claim.param == "algo" else run.params.get(claim.param)
-    return got is not None and any(_same(got, v) for v in values)
+    def side(value: str) -> bool:
+        for name, wanted in claim.parts(value).items():
+            got = run.algo if name == "algo" else run.params.get(name)
+            if got is None or not _same(got, wanted):
+                return False
+        return True
+
+    return any(side(v) for v in values)
+
+
+def _compound_label(parts: dict[str, str]) -> str:
+    """``PREFORL (policy=fixed_var)``: the algorithm, then the other compared params."""
+    algo = parts.get("algo")
+    rest = ", ".join(f"{SYMBOLS.get(k, k)}={_format(k, v)}" for k, v in parts.items()
+                     if k != "algo")
+    return f"{PAPER_NAMES.get(algo, algo)} ({rest})" if algo else rest
 
 
 def _same(x: str, y: str) -> bool:
@@ -321,8 +348,8 @@ def _paper_effect(claim: Claim, contrast: Contrast, task: str) -> float | None:
     cells = [c for c in table_cells(claim.table) if c.task == task]
 
     def mean(values: Sequence[str]) -> float | None:
-        if claim.param == "algo":
-            names = {PAPER_NAMES.get(v, v) for v in values}
+        if "algo" in claim.names:  # the paper's algorithm columns (its own forms)
+            names = {PAPER_NAMES.get(a, a) for v in values if (a := claim.parts(v)["algo"])}
             means = [c.mean for c in cells if c.method in names and not c.setting]
         else:
             means = [c.mean for c in cells if c.setting.partition("=")[0] == claim.param
