@@ -168,6 +168,25 @@ def test_a_compound_claim_compares_a_pair_that_differs_in_two_params():
     assert "no runs of both" in build_claims(runs[:6], [claim], reps=200).rows[0].setting
 
 
+def test_runs_that_all_score_the_same_make_a_vacuous_verdict():
+    """door-open at 100 for every ratio and seed: equivalence holds and says nothing."""
+    (claim,) = [c for c in load_claims() if c.id == "ratio"]
+    runs = [run(task, "preforl", s, 100.0, ablation="ratio", ratio=r)
+            for task in ("door-open", "button-press") for s in range(3)
+            for r in ("1", "inf")]
+    runs += [run("soccer", "preforl", s, 60.0 + s + (r == "1"), ablation="ratio", ratio=r)
+             for s in range(3) for r in ("1", "inf")]
+    rows = build_claims(runs, [claim], reps=200).rows
+    by_scope = {row.scope: row for row in rows}
+    assert by_scope["door-open"].outcome == "reproduced"
+    assert by_scope["door-open"].vacuous == ("vacuous: every run of both sides scored 100, so "
+                                             "these runs cannot tell ratio=1 from ratio=∞")
+    assert by_scope["soccer"].vacuous == "" and by_scope["3 tasks"].vacuous == ""
+    from tracking.claims_render import verdict_text
+
+    assert verdict_text(by_scope["door-open"]).startswith("reproduced (vacuous: every run")
+
+
 def test_performance_profile_and_iqm_curve_by_hand():
     scores = {"a": [1.0, 2.0, 3.0, 4.0], "b": [10.0, 20.0]}
     fraction, low, high = performance_profile(scores, [0.0, 2.5, 15.0, 25.0], reps=200)

@@ -170,6 +170,9 @@ class ClaimRow:
     effect: Effect | None = None  # None: no runs
     verdict: Verdict | None = None
     paper_effect: float | None = None  # the paper's own A - B (its table's means)
+    # "every run of both sides scored 100": runs that cannot tell A from B (a ceiling or a
+    # floor), so a verdict of equivalence, or of no difference, says nothing
+    vacuous: str = ""
 
     @property
     def outcome(self) -> str:
@@ -304,6 +307,14 @@ def _rows(contrast: Contrast, reps: int, seed: int) -> list[ClaimRow]:
     judge = _judge(claim)
     threshold = claim.margin if claim.kind == "equivalence" else claim.min_effect
     rows = []
+
+    def vacuous(scope_tasks: Sequence[str]) -> str:
+        values = {s for t in scope_tasks for side in (a, b) for s in side[t]}
+        if len(values) != 1:
+            return ""
+        return (f"vacuous: every run of both sides scored {_number(values.pop())}, so these "
+                f"runs cannot tell {contrast.label_a} from {contrast.label_b}")
+
     if len(tasks) > 1:
         seeds = min(len(v) for v in (*a.values(), *b.values()))
         scope, setting = f"{len(tasks)} tasks", contrast.setting.text(_seeds_text(a, b))
@@ -313,12 +324,13 @@ def _rows(contrast: Contrast, reps: int, seed: int) -> list[ClaimRow]:
             columns, lambda cols: iqm(cols[:n]) - iqm(cols[n:]), reps, 0.95, seed)
         effect = bootstrap_effect(point, low, high, seeds)
         rows.append(ClaimRow(claim, comparison, scope, "IQM difference", setting, differs,
-                             threshold, effect, judge(effect, threshold)))
+                             threshold, effect, judge(effect, threshold),
+                             vacuous=vacuous(tasks)))
         if claim.kind == "superiority":
             point, low, high = probability_of_improvement_ci(a, b, reps, 0.95, seed)
             effect = bootstrap_effect(point, low, high, seeds)
             rows.append(ClaimRow(claim, comparison, scope, "P(A > B)", setting, differs, 0.5,
-                                 effect, superiority(effect, 0.5)))
+                                 effect, superiority(effect, 0.5), vacuous=vacuous(tasks)))
     if claim.per_task or len(tasks) == 1:
         for task in tasks:
             effect = welch_difference(a[task], b[task])
@@ -326,8 +338,12 @@ def _rows(contrast: Contrast, reps: int, seed: int) -> list[ClaimRow]:
                 claim, comparison, task, "difference of means",
                 contrast.setting.text(f"seeds {len(a[task])}/{len(b[task])}"), differs,
                 threshold, effect, judge(effect, threshold),
-                _paper_effect(claim, contrast, task)))
+                _paper_effect(claim, contrast, task), vacuous([task])))
     return rows
+
+
+def _number(value: float) -> str:
+    return f"{value:g}"
 
 
 def _judge(claim: Claim):

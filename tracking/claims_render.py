@@ -65,7 +65,8 @@ def setting_text(row: ClaimRow) -> str:
 def verdict_text(row: ClaimRow) -> str:
     if row.verdict is None:
         return "no runs"
-    return row.verdict.outcome + (f": {row.verdict.why}" if row.verdict.why else "")
+    text = row.verdict.outcome + (f": {row.verdict.why}" if row.verdict.why else "")
+    return text + (f" ({row.vacuous})" if row.vacuous else "")
 
 
 def cells(row: ClaimRow) -> list[str]:
@@ -150,7 +151,8 @@ def write_claims_csv(rows: list[ClaimRow], path: Path) -> Path:
         writer = csv.writer(file, lineterminator="\n")
         writer.writerow(["claim", "where", "kind", "comparison", "scope", "statistic", "setting",
                          "not_paper_setting", "claimed", "effect", "low", "high", "seeds",
-                         "paper_effect", "verdict", "seeds_needed", "more_seeds", "why"])
+                         "paper_effect", "verdict", "seeds_needed", "more_seeds", "why",
+                         "vacuous"])
         for row in rows:
             e, v = row.effect, row.verdict
             writer.writerow([
@@ -161,5 +163,5 @@ def write_claims_csv(rows: list[ClaimRow], path: Path) -> Path:
                 "" if row.paper_effect is None else repr(row.paper_effect), row.outcome,
                 "" if v is None or v.seeds_needed is None else v.seeds_needed,
                 "" if v is None or v.more_seeds is None else v.more_seeds,
-                "" if v is None else v.why])
+                "" if v is None else v.why, row.vacuous])
     return path

@@ -52,7 +52,9 @@ RULE = (
     "narrower than the distance d from the effect to the nearest boundary (0, or ±m): per "
     "task the smallest n with t(0.975, Welch df at n) x sqrt((s_A² + s_B²) / n) < d (s: the "
     "seeds' sample standard deviations); over all tasks the smallest n with w x sqrt(n0 / n) "
-    "< d (w: the bootstrap interval's half-width at the present n0 seeds).")
+    "< d (w: the bootstrap interval's half-width at the present n0 seeds). A row whose runs "
+    "all scored the same, both sides and every seed (a ceiling or a floor), is marked "
+    "*vacuous* whatever its verdict: those runs cannot tell A from B.")
 
 
 @dataclass(frozen=True)
