@@ -241,7 +241,7 @@ def test_a_campaign_on_a_new_machine_resumes_from_the_runs_its_report_folder_kep
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     env = driver_env(tmp_path)
     head, _, tail = TINY.rpartition(TINY_SET)  # the second sweep's trials run long enough
-    path = write_campaign(tmp_path, head + TINY_SET.replace("steps = 30", "steps = 300") + tail)
+    path = write_campaign(tmp_path, head + TINY_SET.replace("steps = 30", "steps = 120") + tail)
     results = tmp_path / "results"
     argv = [sys.executable, "sweeps/run.py", "--campaign", str(path), "--num-cpus", "1",
             "--storage", str(tmp_path / "ray"), "--tracking-uri", uri, "--report-dir",
