@@ -10,8 +10,9 @@ suite that has the runs (a suite other than the paper's is flagged); the runs: `
 and B are its values, space-separated, of PREFORL's runs; in a superiority claim A's values
 are pooled into one group, and B's), or several joined by ``+`` (``algo+policy``: A
 ``preforl+fixed_var``, B ``bc+gaussian``, runs whose settings differ in both); ``per_task``
-1 for a verdict per task besides the aggregate ones; ``table``, the paper's table whose numbers give the paper's own effect per
-task; ``paper_obs``, ``paper_seeds``, ``paper_episodes``, the paper's setting (empty: unstated).
+1 for a verdict per task besides the aggregate ones; ``table``, the paper's table whose
+numbers give the paper's own effect per task; ``paper_obs``, ``paper_seeds``,
+``paper_episodes``, the paper's setting (empty: unstated).
 
 Runs are compared only within one setting: the same suite, profile and hyperparameters but the
 compared one (seed, dataset and logging cadence aside). A claim with runs in several settings
