@@ -8,6 +8,7 @@ import sys
 
 import pytest
 
+from preforl.inference import resolve_precision
 from sweeps.outcome import INTERRUPTED
 from sweeps.run import main
 from tests.conftest import ROOT, driver_env, start_and_stop, sweep_runs
@@ -41,6 +42,8 @@ def test_random_search_logs_one_run_per_configuration_and_seed(local_ray, tmp_pa
             assert run.info.status == "FINISHED" and "stopped_at_step" not in run.data.tags
             assert run.data.tags["ablation"] == "search" and run.data.tags["swept"] == "sigma,lam"
             assert run.data.params["k"] == "20" and run.data.params["dataset_id"]
+            assert run.data.params["precision"] == "auto"  # the quick profile's, resolved here:
+            assert run.data.tags["trained_precision"] == resolve_precision("auto", "cpu")
             steps = [m.step for m in client.get_metric_history(run.info.run_id, "eval/score")]
             assert steps == [10, 20]
             assert [a.path for a in client.list_artifacts(run.info.run_id, "checkpoint")] == \
