@@ -145,6 +145,14 @@ def test_a_fixed_hyperparameter_that_differs_between_sweeps_is_a_separate_settin
     assert "| 70.0 ± 0.0 (2) | **90.0 ± 0.0** (2) |" in markdown  # never 80.0 ± 11.5 (4)
     assert [(c.setting, c.baseline, c.baseline_runs, c.improvement[0])
             for c in report.comparisons] == [("policy=fixed_var", "BC", 2, 1.0)]
+    # alone in its report, a BC that is not its profile's form still says which it is
+    alone = Store(tmp_path / "alone")
+    alone.add("metaworld", "hammer", "bc", 0, [90.0], profile="quick", policy="gaussian",
+              k=100)
+    alone.add("metaworld", "hammer", "bc", 1, [70.0], profile="quick", k=100)  # k: profile's
+    markdown = build_report(alone.uri, [alone.experiment], tmp_path / "alone-out",
+                            log_to_mlflow=False).markdown.read_text()
+    assert "| BC [policy=gaussian] (ours) |" in markdown and "[k=" not in markdown
 
 
 def test_comparisons_hand_computed(store, tmp_path):

@@ -112,7 +112,10 @@ def test_small_ablation_sweep_logs_every_trial(local_ray, tmp_path, capsys):
     client, _, kids = sweep_runs(uri, "abl")
     report = tmp_path / "reports" / "abl"  # built at the end of the sweep, logged to its parent
     table = (report / "report.md").read_text()
-    assert "| Task | PREFORL [sigma=0.01] (ours) | PREFORL [sigma=0.05] (ours) |" in table
+    # the sizes --set fixed, not the quick profile's, are part of what each column is
+    fixed = "batch_size=8, hidden=16,16, k=20, steps=20, window=40"
+    assert (f"| Task | PREFORL [sigma=0.01, {fixed}] (ours) | PREFORL [sigma=0.05, {fixed}] "
+            f"(ours) |") in table
     assert "| button-press | " in table and "(2) |" in table
     parent = kids[0].data.tags["mlflow.parentRunId"]
     assert "report/report.html" in {a.path for a in client.list_artifacts(parent, "report")}

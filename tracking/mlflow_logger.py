@@ -31,7 +31,8 @@ from tracking import schema
 from tracking.store import open_sqlite_store, sqlite_database
 
 __all__ = ["DEFAULT_TRACKING_URI", "MlflowLogger", "TRACKING_SCHEMES", "TrackingError",
-           "WEB_SCHEMES", "experiment_id", "find_or_create_run", "git_commit", "make_client"]
+           "WEB_SCHEMES", "experiment_id", "find_or_create_run", "git_commit", "make_client",
+           "param_text"]
 
 DEFAULT_TRACKING_URI = "sqlite:///runs/mlflow.db"
 _BATCH = 900  # MLflow accepts at most 1000 metrics per log_batch
@@ -52,7 +53,7 @@ class MlflowLogger:
 
     def log_params(self, params: dict[str, Any]) -> None:
         logged = self.client.get_run(self.run_id).data.params
-        fresh = [Param(k, _param_value(v)) for k, v in params.items() if k not in logged]
+        fresh = [Param(k, param_text(v)) for k, v in params.items() if k not in logged]
         for i in range(0, len(fresh), 100):
             self.client.log_batch(self.run_id, params=fresh[i : i + 100])
 
@@ -218,7 +219,8 @@ def _same_value(a: float, b: float) -> bool:
     return a == b or (math.isnan(a) and math.isnan(b))
 
 
-def _param_value(value: Any) -> str:
+def param_text(value: Any) -> str:
+    """A param as MLflow keeps it: lists and tuples comma-joined, the rest ``str``."""
     if isinstance(value, (list, tuple)):
         return ",".join(str(v) for v in value)
     return str(value)

@@ -10,13 +10,17 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field, replace
+from functools import cache
 
 from mlflow import MlflowClient
 from mlflow.entities import Run, ViewType
 from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID
 
+from preforl.catalog import get_spec
+from preforl.config import TrainConfig
+from preforl.errors import PreforlError
 from tracking import schema
-from tracking.mlflow_logger import TrackingError
+from tracking.mlflow_logger import TrackingError, param_text
 
 __all__ = ["LoadedRuns", "RunResult", "load_runs"]
 
@@ -103,20 +107,23 @@ NOT_SETTINGS = frozenset({"algo", schema.SEED, schema.DATASET_ID, "eval_every", 
 
 
 def _with_fixed_settings(results: list[RunResult]) -> list[RunResult]:
-    """Runs of one algorithm (suite, profile, ablation) that differ in a hyperparameter their
-    sweep fixed rather than swept (BC with ``--set policy=gaussian`` beside the main table's BC,
-    image runs beside state runs) are different settings, never pooled: every run of the group
-    gets that hyperparameter into ``swept``, after the swept ones, so tables, comparisons and
-    figures tell them apart (and compare PREFORL with the baseline of its own setting)."""
+    """A hyperparameter a sweep fixed rather than swept is part of what a run measures where
+    it sets a run apart: runs of one algorithm (suite, profile, ablation) that differ in it
+    (BC with ``--set policy=gaussian`` beside the main table's BC, image runs beside state
+    runs), or a run whose value is not its profile's (BC as a Gaussian alone in a report).
+    Every run of the group gets such hyperparameters into ``swept``, after the swept ones, so
+    tables, comparisons and figures never pool different settings and say what each column
+    is (and PREFORL is compared with the baseline of its own setting)."""
     groups: dict[tuple[str, str, str], list[RunResult]] = {}
     for run in results:
         groups.setdefault((run.suite, run.profile, run.ablation), []).append(run)
     extra: dict[tuple[str, str, str], list[str]] = {}
     for key, runs in groups.items():
-        names = sorted({n for r in runs for n in r.params} - NOT_SETTINGS)
+        names = sorted({n for r in runs for n in r.params} - NOT_SETTINGS - {"eval_episodes"})
         extra[key] = [n for n in names if any(
             len({r.params.get(n) for r in runs if r.algo == algo and n not in r.swept}) > 1
-            for algo in {r.algo for r in runs})]
+            for algo in {r.algo for r in runs}) or any(
+            n not in r.swept and n in r.params and _off_profile(r, n) for r in runs)]
     return [replace(run, swept={**run.swept, **{n: run.params.get(n, "?") for n in
                                                 extra[(run.suite, run.profile, run.ablation)]
                                                 if n not in run.swept}})
@@ -145,3 +152,24 @@ def _score_curve(client: MlflowClient, run_id: str) -> tuple[tuple[int, float], 
         if metric.step not in latest or metric.timestamp >= latest[metric.step][0]:
             latest[metric.step] = (metric.timestamp, metric.value)
     return tuple((step, value) for step, (_, value) in sorted(latest.items()))
+
+
+def _off_profile(run: RunResult, name: str) -> bool:
+    """Whether the run's ``name`` is not the value its suite's profile gives it."""
+    expected = _profile_params(run.suite, run.profile, run.params.get("obs", "state"), run.algo)
+    return expected is not None and name in expected and run.params[name] != expected[name]
+
+
+@cache
+def _profile_params(suite: str, profile: str, obs: str, algo: str) -> dict[str, str] | None:
+    """The params a run of ``profile`` logs without --set (None: no such suite or profile)."""
+    try:
+        spec = get_spec(suite)
+    except PreforlError:
+        return None
+    profiles = spec.image_profiles if obs == "image" and spec.image_profiles else spec.profiles
+    if profile not in profiles:
+        return None
+    config = TrainConfig.from_values({**profiles[profile], "algo": algo})
+    return {name: param_text(value) for name, value in config.to_params().items()}
+
