@@ -82,8 +82,11 @@ def export_experiment(client: MlflowClient, experiment: str, folder: Path, *,
 
 
 def archive_is_complete(path: Path) -> bool:
-    """Whether the archive holds a finished sweep (not one caught while it ran)."""
-    return bool(_read(path)[0].get("complete"))
+    """Whether the archive holds a finished sweep (not one caught while it ran): its first
+    line says so, and only that line is read (an archive holds a sweep's every metric point)."""
+    with path.open() as file:
+        header = json.loads(file.readline() or "{}")
+    return bool(header.get("complete"))
 
 
 def restore_experiment(client: MlflowClient, path: Path) -> str | None:
