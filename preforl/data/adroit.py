@@ -16,8 +16,9 @@ dataset's ``ref_min_score`` / ``ref_max_score`` when it has them, else D4RL's pu
 constants (measured on the old D4RL envs, so approximate on gymnasium-robotics). The env's
 ``info["success"]`` at any step gives the success rate, reported beside the score.
 
-gymnasium-robotics 1.2.1-1.4.2 print a notice on import: door's, hammer's and relocate's dense
-rewards changed in 1.2.1 without a new env version. The change is the sign of the hand-to-object
+gymnasium-robotics 1.2.1-1.4.2 print a notice on import (``preforl/data/robotics.py`` keeps it
+out of stderr): door's, hammer's and relocate's dense rewards changed in 1.2.1 without a new
+env version. The change is the sign of the hand-to-object
 term (``+0.1 * distance`` a step where D4RL's envs had ``-0.1``; Gymnasium-Robotics PR 220), so
 returns here are higher than D4RL's envs would give by 0.2 * the summed distance: under half a
 normalized point even when the hand never reaches the object (docs/benchmarks.md, "Adroit's

@@ -28,18 +28,16 @@ from pathlib import Path
 from typing import Any, cast
 
 import gymnasium as gym
-import gymnasium_robotics
 import numpy as np
 from gymnasium.envs.registration import EnvSpec
 
+from preforl.data import robotics  # noqa: F401  (registers the envs)
 from preforl.data.minari_store import dataset_path, flatten_observations, missing_dataset_error
 from preforl.data.seeds import eval_seeds as eval_seeds  # re-exported: the shared range
 from preforl.errors import DatasetError
 
 __all__ = ["FlatGoalObservation", "dataset_metadata", "env_constructor", "eval_seeds",
            "eval_spec_json", "make_env", "normalized_score", "reference_scores"]
-
-gym.register_envs(gymnasium_robotics)
 
 
 def _metadata_file(dataset_id: str) -> Path:

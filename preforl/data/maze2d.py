@@ -55,11 +55,11 @@ from collections.abc import Mapping, Sequence
 from typing import Any, SupportsFloat, cast
 
 import gymnasium as gym
-import gymnasium_robotics
 import numpy as np
 from tqdm.auto import tqdm
 
 from preforl.catalog import MAZE2D_TASKS as TASKS
+from preforl.data import robotics  # noqa: F401  (registers the envs)
 from preforl.data.maze_planner import KD, KP, SWITCH_RADIUS, Cell, MazePlanner, WaypointController
 from preforl.data.minari_store import (
     MinariEpisode,
@@ -76,8 +76,6 @@ __all__ = ["GOAL_RADIUS", "GoalCounting", "MAX_EPISODE_STEPS", "RELABEL_CLEARANC
            "TASKS", "collect", "collect_hint", "count_goal_contacts", "dataset_id", "env_id",
            "eval_seeds", "generate", "is_contact", "load", "load_relabelled", "make_eval_env",
            "relabel", "relabel_goal"]
-
-gym.register_envs(gymnasium_robotics)
 
 ENV_IDS = {"umaze": "PointMaze_UMaze-v3", "medium": "PointMaze_Medium-v3",
            "large": "PointMaze_Large-v3"}
