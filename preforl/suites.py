@@ -21,7 +21,6 @@ from preforl.catalog import PROFILES, SUITES, SuiteSpec, get_spec
 from preforl.config import TrainConfig
 from preforl.data import seeds
 from preforl.data.trajectories import TrajectoryDataset
-from preforl.errors import SuiteError
 from preforl.evaluate import EpisodeRecord
 from preforl.scoring import goals_score, success_score
 
@@ -48,10 +47,8 @@ class Suite(SuiteSpec):
         """This suite for ``obs`` (``state`` | ``image``)."""
         if obs != "image":
             return self
-        if self.image is None:
-            with_images = ", ".join(name for name, spec in SUITES.items() if spec.image_profiles)
-            raise SuiteError(f"suite {self.name} has state observations only; obs=image is "
-                             f"available for: {with_images}")
+        self.profile_values("paper", obs)  # a suite without images says so
+        assert self.image is not None
         return self.image
 
     def eval_seeds(self, task: str, seed: int, n: int) -> list[int]:
@@ -71,10 +68,8 @@ class Suite(SuiteSpec):
     def config(self, profile: str, **values: Any) -> TrainConfig:
         """The profile's hyperparameters with ``values`` (typed or strings) on top; with
         ``obs=image`` the image variant's profile."""
-        suite = self.for_obs(str(values.get("obs", "state")).strip())
-        if profile not in suite.profiles:
-            raise SuiteError(f"unknown profile {profile!r}; valid profiles: {', '.join(PROFILES)}")
-        return TrainConfig.from_values({**suite.profiles[profile], **values})
+        obs = str(values.get("obs", "state")).strip()
+        return TrainConfig.from_values({**self.profile_values(profile, obs), **values})
 
 
 LOADED: dict[str, Suite] = {}  # the suites built so far in this process, by name

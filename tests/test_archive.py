@@ -19,7 +19,7 @@ from tracking.archive import (
     main,
     restore_experiment,
 )
-from tracking.mlflow_logger import experiment_id, make_client
+from tracking.mlflow_logger import experiment_id, make_client, search_all_runs
 from tracking.results import load_runs
 
 
@@ -107,6 +107,35 @@ def test_a_sweep_caught_while_it_ran_restores_only_its_finished_trials(tmp_path)
     assert finished_trials(target, "sweep-x") == {"trial-0", "trial-1"}
     assert finished_trials(source, "sweep-x") == {"trial-0", "trial-1"}  # not the failed one
     assert finished_trials(target, "no-such-sweep") == set()
+
+
+def test_a_deleted_run_is_left_out_of_the_archive_and_the_finished_trials(tmp_path):
+    """A run the user deleted in the UI was discarded: a restore must not bring it back."""
+    source = _sweep_store(f"sqlite:///{tmp_path}/a.db")
+    exp = source.get_experiment_by_name("sweep-x").experiment_id
+    trial_0 = next(r for r in search_all_runs(source, [exp]) if r.info.run_name == "trial-0")
+    source.delete_run(trial_0.info.run_id)
+    path = export_experiment(source, "sweep-x", tmp_path / "runs", complete=True)
+    names = [json.loads(line)["run_name"] for line in path.read_text().splitlines()[1:]]
+    assert names == ["sweep-x", "trial-1", "trial-2"]
+    assert finished_trials(source, "sweep-x") == {"trial-1"}
+
+
+def test_search_all_runs_reads_every_page_and_stops_at_a_limit(tmp_path, monkeypatch):
+    client = _sweep_store(f"sqlite:///{tmp_path}/a.db")
+    exp = client.get_experiment_by_name("sweep-x").experiment_id
+    pages = []
+    search = client.search_runs
+
+    def one_per_page(ids, max_results, page_token=None):  # a server answering 1 run a page
+        pages.append(page_token)
+        return search(ids, max_results=1, page_token=page_token)
+
+    monkeypatch.setattr(client, "search_runs", one_per_page)
+    assert len({r.info.run_id for r in search_all_runs(client, [exp])}) == 4
+    assert len(pages) == 4 and pages[0] is None
+    pages.clear()
+    assert len(search_all_runs(client, [exp], limit=2)) == 2 and len(pages) == 2
 
 
 def test_restore_refuses_a_damaged_file_and_the_cli_says_so(tmp_path, capsys):

@@ -51,6 +51,21 @@ def test_bad_hyperparameters(capsys, assignment, fragment):
     fails([*TRAIN, "--set", assignment], capsys, fragment)
 
 
+def test_images_on_a_suite_without_them_name_the_suites_with_images(capsys):
+    fails(["train", "--suite", "maze2d", "--task", "umaze", "--set", "obs=image"], capsys,
+          "suite maze2d has state observations only; obs=image is available for: metaworld")
+
+
+def test_the_image_setting_takes_the_image_profiles_values():
+    from preforl.catalog import get_spec
+
+    spec = get_spec("metaworld")
+    assert spec.profile_values("quick", "image")["encoder"] == "conv"
+    assert "encoder" not in spec.profile_values("quick", "state")
+    config = suites.get_suite("metaworld").config("quick", obs="image")
+    assert (config.obs, config.batch_size, config.steps) == ("image", 16, 2000)
+
+
 def test_negative_seed_is_refused():
     from preforl.config import TrainConfig
     from preforl.errors import ConfigError

@@ -23,12 +23,18 @@ from pathlib import Path
 from typing import Any
 
 from mlflow import MlflowClient
-from mlflow.entities import Metric, Param, Run, ViewType
+from mlflow.entities import Metric, Param, Run
 from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
 
 from preforl.errors import PreforlError
 from tracking import schema
-from tracking.mlflow_logger import DEFAULT_TRACKING_URI, TrackingError, experiment_id, make_client
+from tracking.mlflow_logger import (
+    DEFAULT_TRACKING_URI,
+    TrackingError,
+    experiment_id,
+    make_client,
+    search_all_runs,
+)
 
 __all__ = ["FORMAT", "archive_folder", "archive_is_complete", "archive_path",
            "export_experiment", "finished_trials", "restore_experiment"]
@@ -48,7 +54,7 @@ def finished_trials(client: MlflowClient, experiment: str) -> set[str]:
     found = client.get_experiment_by_name(experiment)
     if found is None:
         return set()
-    return {run.data.tags[schema.TRIAL_KEY] for run in _all_runs(client, found.experiment_id)
+    return {run.data.tags[schema.TRIAL_KEY] for run in search_all_runs(client, [found.experiment_id])
             if run.info.status == "FINISHED" and schema.TRIAL_KEY in run.data.tags}
 
 
@@ -59,15 +65,16 @@ def archive_path(folder: Path, experiment: str) -> Path:
 
 def export_experiment(client: MlflowClient, experiment: str, folder: Path, *,
                       complete: bool = False) -> Path:
-    """Writes every run of ``experiment`` to ``folder/EXPERIMENT.jsonl`` (replaced atomically):
-    a first line naming the experiment and its tags, then one line per run, ordered by start
-    time and name so that exporting the same runs twice gives the same file. ``complete``: the
-    sweep has finished (a campaign's archive of a sweep still running says False)."""
+    """Writes every run of ``experiment`` but the deleted ones to ``folder/EXPERIMENT.jsonl``
+    (replaced atomically): a first line naming the experiment and its tags, then one line per
+    run, ordered by start time and name so that exporting the same runs twice gives the same
+    file. ``complete``: the sweep has finished (a campaign's archive of a sweep still running
+    says False)."""
     found = client.get_experiment_by_name(experiment)
     if found is None:
         raise TrackingError(f"no experiment {experiment!r} at "
                             f"{client.tracking_uri.partition('?')[0]} to export")
-    runs = _all_runs(client, found.experiment_id)
+    runs = search_all_runs(client, [found.experiment_id])
     runs.sort(key=lambda run: (run.info.start_time or 0, run.info.run_name or "",
                                run.info.run_id))
     lines = [{"format": FORMAT, "experiment": experiment, "complete": complete,
@@ -100,7 +107,7 @@ def restore_experiment(client: MlflowClient, path: Path) -> str | None:
                    if MLFLOW_PARENT_RUN_ID not in r["tags"] or r["status"] == "FINISHED"]
     name = header["experiment"]
     existing = client.get_experiment_by_name(name)
-    if existing is not None and _all_runs(client, existing.experiment_id, limit=1):
+    if existing is not None and search_all_runs(client, [existing.experiment_id], limit=1):
         return None
     exp_id = experiment_id(client, name)
     for key, value in header["tags"].items():
@@ -157,18 +164,6 @@ def _read(path: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
         raise PreforlError(f"{path}: not an archive of tracking.archive (format {FORMAT}); "
                            f"write one with python -m tracking.archive export")
     return lines[0], lines[1:]
-
-
-def _all_runs(client: MlflowClient, exp_id: str, limit: int | None = None) -> list[Run]:
-    runs: list[Run] = []
-    token = None
-    while True:
-        page = client.search_runs([exp_id], run_view_type=ViewType.ALL,
-                                  max_results=limit or 1000, page_token=token)
-        runs.extend(page)
-        token = page.token
-        if not token or (limit and len(runs) >= limit):
-            return runs
 
 
 def parser() -> argparse.ArgumentParser:

@@ -314,7 +314,7 @@ def _rows(contrast: Contrast, reps: int, seed: int) -> list[ClaimRow]:
         values = {s for t in scope_tasks for side in (a, b) for s in side[t]}
         if len(values) != 1:
             return ""
-        return (f"vacuous: every run of both sides scored {_number(values.pop())}, so these "
+        return (f"vacuous: every run of both sides scored {values.pop():g}, so these "
                 f"runs cannot tell {contrast.label_a} from {contrast.label_b}")
 
     if len(tasks) > 1:
@@ -342,10 +342,6 @@ def _rows(contrast: Contrast, reps: int, seed: int) -> list[ClaimRow]:
                 threshold, effect, judge(effect, threshold),
                 _paper_effect(claim, contrast, task), vacuous([task])))
     return rows
-
-
-def _number(value: float) -> str:
-    return f"{value:g}"
 
 
 def _judge(claim: Claim):

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from mlflow import MlflowClient
-from mlflow.entities import Dataset, DatasetInput, Metric, Param, RunTag
+from mlflow.entities import Dataset, DatasetInput, Metric, Param, Run, RunTag
 from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
 
 from preforl.errors import PreforlError
@@ -32,7 +32,7 @@ from tracking.store import open_sqlite_store, sqlite_database
 
 __all__ = ["DEFAULT_TRACKING_URI", "MlflowLogger", "TRACKING_SCHEMES", "TrackingError",
            "WEB_SCHEMES", "experiment_id", "find_or_create_run", "git_commit", "make_client",
-           "param_text"]
+           "param_text", "search_all_runs"]
 
 DEFAULT_TRACKING_URI = "sqlite:///runs/mlflow.db"
 _BATCH = 900  # MLflow accepts at most 1000 metrics per log_batch
@@ -174,6 +174,21 @@ def experiment_id(client: MlflowClient, name: str) -> str:
     if database is not None:
         location = (database.resolve().parent / "mlartifacts" / name).as_uri()
     return client.create_experiment(name, artifact_location=location, tags=kind)
+
+
+def search_all_runs(client: MlflowClient, experiment_ids: list[str], *,
+                    limit: int | None = None) -> list[Run]:
+    """Every run of the experiments but the deleted ones, page after page (a search answers
+    1000 at most); with ``limit``, the first ``limit`` found."""
+    runs: list[Run] = []
+    token = None
+    while True:
+        page = client.search_runs(experiment_ids, max_results=min(limit or 1000, 1000),
+                                  page_token=token)
+        runs.extend(page)
+        token = page.token
+        if not token or (limit is not None and len(runs) >= limit):
+            return runs[:limit]
 
 
 def find_or_create_run(

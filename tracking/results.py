@@ -20,7 +20,7 @@ from preforl.catalog import get_spec
 from preforl.config import TrainConfig
 from preforl.errors import PreforlError
 from tracking import schema
-from tracking.mlflow_logger import TrackingError, param_text
+from tracking.mlflow_logger import TrackingError, param_text, search_all_runs
 
 __all__ = ["LoadedRuns", "RunResult", "load_runs"]
 
@@ -74,7 +74,7 @@ def load_runs(client: MlflowClient, experiments: list[str]) -> LoadedRuns:
                 f"{', '.join(known) or 'none'} (pass one with --experiment)")
         ids.append(experiment.experiment_id)
     loaded = LoadedRuns(results=[], parent_run_ids=[])
-    for run in _search_all(client, ids):
+    for run in search_all_runs(client, ids):
         tags = run.data.tags
         if MLFLOW_PARENT_RUN_ID not in tags:
             if schema.SWEEP in tags:
@@ -117,32 +117,33 @@ def _with_fixed_settings(results: list[RunResult]) -> list[RunResult]:
     groups: dict[tuple[str, str, str], list[RunResult]] = {}
     for run in results:
         groups.setdefault((run.suite, run.profile, run.ablation), []).append(run)
-    extra: dict[tuple[str, str, str], list[str]] = {}
-    for key, runs in groups.items():
-        names = sorted({n for r in runs for n in r.params} - NOT_SETTINGS - {"eval_episodes"})
-        extra[key] = [n for n in names if any(
-            len({r.params.get(n) for r in runs if r.algo == algo and n not in r.swept}) > 1
-            for algo in {r.algo for r in runs}) or any(
-            n not in r.swept and n in r.params and _off_profile(r, n) for r in runs)]
-    return [replace(run, swept={**run.swept, **{n: run.params.get(n, "?") for n in
-                                                extra[(run.suite, run.profile, run.ablation)]
-                                                if n not in run.swept}})
-            if extra[(run.suite, run.profile, run.ablation)] else run for run in results]
+    settings = {key: _fixed_settings(runs) for key, runs in groups.items()}
+    out = []
+    for run in results:
+        fixed = [n for n in settings[(run.suite, run.profile, run.ablation)] if n not in run.swept]
+        out.append(replace(run, swept={**run.swept, **{n: run.params.get(n, "?") for n in fixed}})
+                   if fixed else run)
+    return out
+
+
+def _fixed_settings(runs: list[RunResult]) -> list[str]:
+    """The params, of one group's runs, that set runs apart without being swept: those taking
+    more than one value among one algorithm's runs, and those a run holds off its profile."""
+    names = sorted({n for r in runs for n in r.params} - NOT_SETTINGS - {"eval_episodes"})
+
+    def differs_within_an_algo(name: str) -> bool:
+        return any(len({r.params.get(name) for r in runs if r.algo == algo
+                        and name not in r.swept}) > 1 for algo in {r.algo for r in runs})
+
+    def off_profile(name: str) -> bool:
+        return any(name not in r.swept and name in r.params and _off_profile(r, name)
+                   for r in runs)
+
+    return [n for n in names if differs_within_an_algo(n) or off_profile(n)]
 
 
 def _swept(tags: dict[str, str], params: dict[str, str]) -> dict[str, str]:
     return {name: params.get(name, "?") for name in schema.swept_names(tags)}
-
-
-def _search_all(client: MlflowClient, experiment_ids: list[str]) -> list[Run]:
-    runs: list[Run] = []
-    token = None
-    while True:
-        page = client.search_runs(experiment_ids, max_results=1000, page_token=token)
-        runs.extend(page)
-        token = page.token
-        if not token:
-            return runs
 
 
 def _score_curve(client: MlflowClient, run_id: str) -> tuple[tuple[int, float], ...]:
@@ -164,12 +165,9 @@ def _off_profile(run: RunResult, name: str) -> bool:
 def _profile_params(suite: str, profile: str, obs: str, algo: str) -> dict[str, str] | None:
     """The params a run of ``profile`` logs without --set (None: no such suite or profile)."""
     try:
-        spec = get_spec(suite)
+        values = get_spec(suite).profile_values(profile, obs)
     except PreforlError:
         return None
-    profiles = spec.image_profiles if obs == "image" and spec.image_profiles else spec.profiles
-    if profile not in profiles:
-        return None
-    config = TrainConfig.from_values({**profiles[profile], "algo": algo})
+    config = TrainConfig.from_values({**values, "algo": algo})
     return {name: param_text(value) for name, value in config.to_params().items()}
 
