@@ -115,6 +115,30 @@ def test_ablation_table_columns_are_the_swept_values(store, tmp_path):
     assert cells[("hammer-expert", "λ=0.5", "ours")]["mean"] == ""
 
 
+def test_the_papers_grids_run_on_metaworld_and_full_demos_have_their_own_tables(tmp_path):
+    """Tables 5-7 on MetaWorld (the paper ran them on Adroit): our columns alone, no Adroit
+    rows; Table 4 on full-length demonstrations: beside the paper's Table 4 columns."""
+    s = Store(tmp_path)
+    for ratio, finals in (("1", [40.0, 50.0]), ("inf", [60.0])):
+        for seed, final in enumerate(finals):
+            s.add("metaworld", "soccer", "preforl", seed, [final], ablation="ratio", ratio=ratio)
+    s.add("metaworld-full-demos", "soccer", "preforl", 0, [26.0])
+    s.add("metaworld-full-demos", "soccer", "bc", 0, [32.0])
+    report = build_report(s.uri, [s.experiment], tmp_path / "out", log_to_mlflow=False)
+    assert [(t.spec.number, t.spec.suite) for t in report.tables] == [
+        (4, "metaworld-full-demos"), (5, "metaworld")]
+    ratio = read_csv(tmp_path / "out" / "table5_metaworld_ratio.csv")
+    assert set(ratio) == {("soccer", "ratio=1", "ours"), ("soccer", "ratio=∞", "ours")}
+    assert float(ratio[("soccer", "ratio=1", "ours")]["mean"]) == 45.0
+    full = read_csv(tmp_path / "out" / "table4_metaworld-full-demos.csv")
+    assert float(full[("soccer", "BC", "ours")]["mean"]) == 32.0
+    assert float(full[("soccer", "PREFORL", "paper")]["mean"]) == 67.7  # the paper's Table 4
+    markdown = report.markdown.read_text()
+    assert "## Table 5: Degraded-to-preferred ratio (MetaWorld, PREFORL)" in markdown
+    assert "The paper ran this grid on Adroit" in markdown
+    assert [(c.suite, c.baseline) for c in report.comparisons] == [("metaworld-full-demos", "BC")]
+
+
 def test_runs_with_different_swept_values_are_separate_columns(tmp_path):
     s = Store(tmp_path)
     for sigma, finals in ((0.01, [60.0, 80.0]), (0.05, [20.0])):

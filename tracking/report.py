@@ -109,7 +109,8 @@ def build_report(tracking_uri: str, experiments: list[str], out: str | Path, *,
 def _summary(report: Report, tracking_uri: str) -> list[str]:
     runs = report.runs
     skipped = runs.skipped_text
-    missing = [str(s.number) for s in TABLES if s.number not in {t.spec.number for t in report.tables}]
+    shown = {t.spec.number for t in report.tables}
+    missing = [str(n) for n in dict.fromkeys(s.number for s in TABLES) if n not in shown]
     lines = [f"Built {datetime.now(UTC):%Y-%m-%d %H:%M} UTC from {tracking_uri}: "
              f"{len(runs.results)} finished trial runs" + (f" (left out: {skipped})" if skipped else "")
              + ". Scores are each run's last `eval/score`."]

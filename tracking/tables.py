@@ -48,6 +48,15 @@ _IMAGES = ("The paper's numbers come from 84x84 RGB observations with a fine-tun
            "(`--set obs=image --set encoder=resnet50`); its 16th cell repeats the heading Soccer, "
            "so door-open has no published value.")
 
+_FULL_DEMOS = ("Not one of the paper's settings: the demonstrations run the whole 500-step "
+               "episode instead of stopping after the first success (a reading of the gap to "
+               "the paper). The paper's columns are its Table 4, from images.")
+_ON_METAWORLD = ("The paper ran this grid on Adroit; these runs are on MetaWorld (Adroit's "
+                 "published data may be out of reach, as on a machine without a network), "
+                 "where the paper gives no numbers.")
+
+# Tables 5-7 on MetaWorld and Table 4 on full-length demonstrations: the paper's grids in the
+# settings a CPU campaign runs them in (sweeps/campaigns/cpu.toml), after the paper's own
 TABLES: tuple[TableSpec, ...] = (
     TableSpec(1, "Adroit: D4RL normalized score", "adroit", algos=("preforl", "bc", "cpl")),
     TableSpec(2, "Sparse-MuJoCo: success rate (%)", "sparse-mujoco", algos=("preforl", "cpl", "bc")),
@@ -55,9 +64,17 @@ TABLES: tuple[TableSpec, ...] = (
               decimals=2),
     TableSpec(4, "MetaWorld: success rate (%), PREFORL against BC", "metaworld",
               algos=("preforl", "bc"), note=_IMAGES),
+    TableSpec(4, "MetaWorld, full-length demonstrations: success rate (%), PREFORL against BC",
+              "metaworld-full-demos", algos=("preforl", "bc"), note=_FULL_DEMOS),
     TableSpec(5, "Degraded-to-preferred ratio (Adroit, PREFORL)", "adroit", "ratio", param="ratio"),
+    TableSpec(5, "Degraded-to-preferred ratio (MetaWorld, PREFORL)", "metaworld", "ratio",
+              param="ratio", note=_ON_METAWORLD),
     TableSpec(6, "Contrastive bias λ (Adroit, PREFORL)", "adroit", "lambda", param="lam"),
+    TableSpec(6, "Contrastive bias λ (MetaWorld, PREFORL)", "metaworld", "lambda", param="lam",
+              note=_ON_METAWORLD),
     TableSpec(7, "Segment length k, window 200 (Adroit, PREFORL)", "adroit", "k", param="k"),
+    TableSpec(7, "Segment length k, window 200 (MetaWorld, PREFORL)", "metaworld", "k", param="k",
+              note=_ON_METAWORLD),
     TableSpec(8, "MetaWorld: CPL and PREFORL, success rate (%)", "metaworld",
               algos=("preforl", "cpl"), shown_when=("cpl",)),
     TableSpec(9, "AntMaze: success rate (%)", "antmaze", algos=("preforl", "bc")),
@@ -111,7 +128,8 @@ def build_table(spec: TableSpec, results: list[RunResult]) -> Table | None:
         runs = [r for r in runs if r.algo in spec.algos]
     if not any(r.algo in (spec.shown_when or spec.algos or ("preforl",)) for r in runs):
         return None
-    paper = table_cells(spec.number)
+    tasks_here = set(get_spec(spec.suite).tasks)  # a table's grid run on another suite: none
+    paper = tuple(cell for cell in table_cells(spec.number) if cell.task in tasks_here)
     scores: dict[tuple[str, tuple], list[float]] = defaultdict(list)
     for run in runs:
         scores[(run.task, _column_key(spec, run))].append(run.score)
