@@ -36,12 +36,16 @@ import json
 import math
 import sys
 import tomllib
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from preforl.catalog import get_spec
 from preforl.errors import ConfigError, PreforlError
+
+if TYPE_CHECKING:
+    from sweeps.space import TrialSpec
 
 __all__ = ["CAMPAIGNS_DIR", "Campaign", "CampaignArchive", "CampaignState", "CampaignSweep",
            "load_campaign"]
@@ -73,6 +77,11 @@ class Campaign:
     @property
     def experiments(self) -> list[str]:
         return [sweep.experiment for sweep in self.sweeps]
+
+    def in_order(self, experiments: Iterable[str]) -> list[str]:
+        """Those of ``experiments`` that are the campaign's, in the campaign's order."""
+        wanted = set(experiments)
+        return [experiment for experiment in self.experiments if experiment in wanted]
 
     def select(self, only: str | None) -> list[CampaignSweep]:
         """The sweeps ``--only NAME,...`` names (every sweep without it)."""
@@ -289,8 +298,17 @@ class CampaignArchive:
                 except TrackingError as error:  # the store lost it; Ray's state still counts
                     print(f"campaign {campaign.name}: {experiment} not archived: {error}",
                           file=sys.stderr, flush=True)
-        done = set(finished) | set(complete)
-        return [experiment for experiment in campaign.experiments if experiment in done]
+        return campaign.in_order([*finished, *complete])
+
+    def trials_left(self, experiment: str, trials: list[TrialSpec], tracking_uri: str
+                    ) -> list[TrialSpec]:
+        """Of a sweep restored from an archive caught while it ran, the trials whose runs the
+        store does not hold FINISHED: those a new machine still has to run."""
+        from tracking.archive import finished_trials
+        from tracking.mlflow_logger import make_client
+
+        done = finished_trials(make_client(tracking_uri), experiment)
+        return [trial for trial in trials if trial.key not in done]
 
     def save(self, sweep: CampaignSweep, tracking_uri: str) -> Path:
         """Archives a sweep that has just finished."""

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -186,7 +186,12 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
             continue
         sweep_args.resume = (storage / sweep.experiment).exists()
         if not sweep_args.resume and plan.search is None:  # a sweep restored from its archive
-            plan = _without_finished_trials(plan, tracking_uri, heading)
+            left = archive.trials_left(plan.experiment, plan.trials, tracking_uri)
+            if len(left) < len(plan.trials):
+                print(f"{heading}: {len(plan.trials) - len(left)} of its {len(plan.trials)} "
+                      f"trials finished before (their runs are in the store), {len(left)} to "
+                      f"run", flush=True)
+                plan = replace(plan, trials=left)
             if not plan.trials:
                 state.mark_finished(sweep.experiment)
                 finished.append(sweep.experiment)
@@ -208,30 +213,12 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
                   flush=True)
         status = max(status, code)
         # the campaign's report so far, after every sweep: a partial campaign, a partial report
-        write_report(tracking_uri, [s.experiment for s in campaign.sweeps
-                                    if s.experiment in finished + ran], report_dir)
+        write_report(tracking_uri, campaign.in_order(finished + ran), report_dir)
     print("\n" + ui_lines(tracking_uri, campaign.experiments,
                           heading=f"campaign {campaign.name}'s experiments"))
     if not ran and finished:
-        write_report(tracking_uri, [s.experiment for s in campaign.sweeps
-                                    if s.experiment in finished], report_dir)
+        write_report(tracking_uri, campaign.in_order(finished), report_dir)
     return status
-
-
-def _without_finished_trials(plan: SweepPlan, tracking_uri: str, heading: str) -> SweepPlan:
-    """The sweep minus the trials whose runs the store holds FINISHED (restored from a
-    campaign's archive of a sweep that was running when its machine was lost)."""
-    from dataclasses import replace
-
-    from tracking.archive import finished_trials
-    from tracking.mlflow_logger import make_client
-
-    done = finished_trials(make_client(tracking_uri), plan.experiment)
-    left = [trial for trial in plan.trials if trial.key not in done]
-    if len(left) < len(plan.trials):
-        print(f"{heading}: {len(plan.trials) - len(left)} of its {len(plan.trials)} trials "
-              f"finished before (their runs are in the store), {len(left)} to run", flush=True)
-    return replace(plan, trials=left)
 
 
 def _dry_run(args: argparse.Namespace, plans: list[SweepPlan], campaign: str | None = None
