@@ -6,10 +6,13 @@ access to the tracking server. Runs are found again by tag after a driver restar
 per step (``MlflowLogger.log_history``: a trial resumed after a killed driver reports again the
 steps since Tune last saved its state, which the run already holds).
 
-A resumed sweep ends with ``reconcile``: the driver's queue of writes lives in its memory, so a
-driver killed during an outage loses what it held, and Tune does not report again what it had
-recorded before the kill; every report is also in the trial's ``result.json`` in Ray's storage,
-which ``reconcile`` logs where the run lacks it.
+Tune resumes a sweep with the callback it pickled when the sweep started; unpickled inside
+``restoring`` it takes the resuming driver's settings (tracking URI, report folder, archive),
+so ``--resume`` logs where its own command line says. A resumed sweep ends with
+``reconcile``: the driver's queue of writes lives in its memory, so a driver killed during an
+outage loses what it held, and Tune does not report again what it had recorded before the
+kill; every report is also in the trial's ``result.json`` in Ray's storage, which
+``reconcile`` logs where the run lacks it.
 
 A tracking-server outage does not fail trials: every write goes through an ``Outbox`` that
 queues it while the server does not answer and sends it, in order, once the server is back.
@@ -24,7 +27,7 @@ import json
 import logging
 import tempfile
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from functools import partial
 from pathlib import Path
 from types import SimpleNamespace
@@ -53,6 +56,10 @@ if TYPE_CHECKING:
 # Attributes a sweep's pickled callback may lack (added after it was saved), with their defaults.
 log = logging.getLogger(__name__)
 CALLBACK_DEFAULTS: dict[str, Any] = {"description": "", "outage_timeout": 600.0, "archive": None}
+# What the driver now restoring a sweep says about where to log (``restoring``), by sweep name
+_RESTORING: dict[str, dict[str, Any]] = {}
+_SETTINGS = ("tracking_uri", "experiment", "sweep_params", "description", "archive",
+             "outage_timeout")
 
 
 class MlflowSweepCallback(tune.Callback):
@@ -79,8 +86,24 @@ class MlflowSweepCallback(tune.Callback):
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         """``--resume`` unpickles the callback Tune saved when the sweep started, possibly by an
-        older version of this class: attributes added since take their defaults."""
-        self.__dict__.update({**CALLBACK_DEFAULTS, **state})
+        older version of this class: attributes added since take their defaults. Unpickled
+        while a driver is ``restoring`` the sweep, it takes that driver's settings."""
+        self.__dict__.update({**CALLBACK_DEFAULTS, **state,
+                              **_RESTORING.get(state.get("sweep", ""), {})})
+        self._outbox = Outbox(self.tracking_uri)
+
+    @contextlib.contextmanager
+    def restoring(self) -> Iterator[None]:
+        """Around ``Tuner.restore``: Tune restores a sweep with the callbacks it pickled when
+        the sweep started (``Tuner.restore`` takes no new ones), which would log a resumed
+        sweep to the tracking URI, archive and report folder of its first driver. Callbacks
+        of this sweep unpickled meanwhile take this one's settings instead: ``--resume
+        --tracking-uri NEW`` logs to NEW."""
+        _RESTORING[self.sweep] = {name: getattr(self, name) for name in _SETTINGS}
+        try:
+            yield
+        finally:
+            _RESTORING.pop(self.sweep, None)
 
     @property
     def parent(self) -> MlflowLogger:

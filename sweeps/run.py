@@ -278,8 +278,9 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
                                 parameter_columns=table_parameters(trials))
     resumed = args.resume and tune_state_saved(storage / experiment)
     if resumed:
-        tuner = tune.Tuner.restore(str(storage / experiment), runnable, resume_unfinished=True,
-                                   resume_errored=True)
+        with callback.restoring():  # the restored callbacks log where this command says
+            tuner = tune.Tuner.restore(str(storage / experiment), runnable,
+                                       resume_unfinished=True, resume_errored=True)
     else:  # a new sweep, or one whose driver was killed before Tune saved its state
         space = {"spec": tune.grid_search([t.as_dict() for t in trials]),
                  "cpus": args.cpus_per_trial, "eval_workers": args.eval_workers}

@@ -181,8 +181,9 @@ def tune_search(args: argparse.Namespace, plan: Any, storage: Path, report_dir: 
     os.environ["RAY_AIR_NEW_OUTPUT"] = "0"  # the classic trial table, with chosen columns
     os.environ["TUNE_DISABLE_AUTO_CALLBACK_LOGGERS"] = "1"  # the loggers are build_tuner's
     if args.resume:
-        tuner = tune.Tuner.restore(str(storage / plan.experiment), runnable,
-                                   resume_unfinished=True, resume_errored=True)
+        with callback.restoring():  # the restored callbacks log where this command says
+            tuner = tune.Tuner.restore(str(storage / plan.experiment), runnable,
+                                       resume_unfinished=True, resume_errored=True)
     else:
         tuner = build_tuner(args, search, plan.experiment, storage, runnable, callback)
     started = time.time()

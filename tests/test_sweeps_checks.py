@@ -145,6 +145,41 @@ def test_a_callback_pickled_by_an_older_version_resumes_with_the_new_attributes(
     assert parent.data.params["suite"] == "metaworld" and len(kids) == 1
 
 
+def test_a_restored_sweeps_callbacks_log_where_the_resuming_command_says(tmp_path):
+    """Tune restores a sweep with the callbacks it pickled at the start (``Tuner.restore``
+    takes no new ones): restored while the new driver's callback is ``restoring``, they take
+    its tracking URI, description and archive; restored otherwise, they keep their own."""
+    from ray import tune
+
+    from sweeps.mlflow_callback import MlflowSweepCallback
+
+    def trainable(config):
+        tune.report({"x": 1})
+
+    first = MlflowSweepCallback(f"sqlite:///{tmp_path}/first.db", "s", "s", {"trials": 1})
+    tune.Tuner(trainable, run_config=tune.RunConfig(  # saves tuner.pkl; starts no Ray
+        name="s", storage_path=str(tmp_path / "ray"), callbacks=[first]))
+    again = MlflowSweepCallback(f"sqlite:///{tmp_path}/again.db", "s", "s", {"trials": 1},
+                                description="resumed", archive=tmp_path / "runs")
+
+    def restored_callback():
+        tuner = tune.Tuner.restore(str(tmp_path / "ray" / "s"), trainable)
+        (callback,) = tuner._local_tuner.get_run_config().callbacks  # Tune's own, unpickled
+        return callback
+
+    with again.restoring():
+        callback = restored_callback()
+    assert (callback.tracking_uri, callback.description, callback.archive) == (
+        again.tracking_uri, "resumed", tmp_path / "runs")
+    assert callback._outbox.tracking_uri == again.tracking_uri
+    spec = expand_trials(get_suite("metaworld"), tasks=["button-press"], algos=["bc"], seeds=1,
+                         profile="quick", ablation="none", overrides={}, grids={})[0]
+    callback._log_result(FakeTrial(spec), {"history": [{"step": 5, "train/loss": 0.5}]}, 1000)
+    assert len(sweep_runs(again.tracking_uri, "s")[2]) == 1
+    assert not (tmp_path / "first.db").exists()
+    assert restored_callback().tracking_uri == first.tracking_uri  # not restoring: its own
+
+
 def test_a_replayed_report_adds_no_metric_points(tmp_path, caplog):
     """After a killed driver, a resumed trial reports steps its run already holds again (Tune's
     state is older than the MLflow record): one point per metric and step stays."""
