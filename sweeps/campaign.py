@@ -302,13 +302,25 @@ class CampaignArchive:
 
     def trials_left(self, experiment: str, trials: list[TrialSpec], tracking_uri: str
                     ) -> list[TrialSpec]:
-        """Of a sweep restored from an archive caught while it ran, the trials whose runs the
-        store does not hold FINISHED: those a new machine still has to run."""
-        from tracking.archive import finished_trials
-        from tracking.mlflow_logger import make_client
+        """The trials of a sweep whose runs neither the store (if there is one) nor the
+        sweep's archive holds FINISHED: those a resume still has to run. Reads only."""
+        from tracking.archive import archive_path, archived_finished_trials, finished_trials
+        from tracking.mlflow_logger import TrackingError, make_client
 
-        done = finished_trials(make_client(tracking_uri), experiment)
+        done: set[str] = set()
+        try:
+            done = finished_trials(make_client(tracking_uri, must_exist=True), experiment)
+        except TrackingError:  # no store yet (a new machine): the archive alone
+            pass
+        path = archive_path(self.folder, experiment)
+        if path.is_file():
+            done |= archived_finished_trials(path)
         return [trial for trial in trials if trial.key not in done]
+
+    def finished(self, campaign: Campaign, state: CampaignState) -> list[str]:
+        """The campaign's finished sweeps as a resume would count them, without restoring
+        anything (``sync`` restores): those the Ray state marks and those archived complete."""
+        return campaign.in_order([*state.finished(), *self.experiments(campaign, complete=True)])
 
     def save(self, sweep: CampaignSweep, tracking_uri: str) -> Path:
         """Archives a sweep that has just finished."""

@@ -16,16 +16,23 @@ from preforl.suites import Suite
 from tracking.mlflow_logger import DEFAULT_TRACKING_URI, make_client
 
 __all__ = ["check_datasets", "check_reachable", "checked_tracking_uri", "ray_address",
-           "start_ray", "writable_folder"]
+           "start_ray", "tracking_uri_of", "writable_folder"]
 
 
 def ray_address(args: argparse.Namespace) -> str | None:
     return args.address or os.environ.get("RAY_ADDRESS")
 
 
+def tracking_uri_of(args: argparse.Namespace) -> str:
+    """The MLflow URI a sweep logs to: ``--tracking-uri``, else $MLFLOW_TRACKING_URI, else the
+    default store."""
+    uri: str = args.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI", DEFAULT_TRACKING_URI)
+    return uri
+
+
 def checked_tracking_uri(args: argparse.Namespace) -> str:
     """The MLflow URI, checked now: an unusable one fails before Ray starts."""
-    uri: str = args.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI", DEFAULT_TRACKING_URI)
+    uri = tracking_uri_of(args)
     make_client(uri).search_experiments(max_results=1)
     return uri
 

@@ -35,6 +35,7 @@ from sweeps.preflight import (  # noqa: E402
     checked_tracking_uri,
     ray_address,
     start_ray,
+    tracking_uri_of,
     writable_folder,
 )
 from sweeps.search import (  # noqa: E402
@@ -152,17 +153,22 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
                      "max_failures", "address", "tracking_uri", "storage", "dry_run"):
             setattr(sweep_args, name, getattr(args, name))
         runs.append((sweep, sweep_args, plan))
+    storage = Path(args.storage or "runs/ray").expanduser().resolve()
+    reports = storage.parent / "reports"
+    report_dir = Path(args.report_dir or reports / campaign.name).expanduser().resolve()
+    state = CampaignState(storage, campaign.name)
+    archive = CampaignArchive(report_dir)
     if args.dry_run:
-        return _dry_run(args, [plan for sweep, _, plan in runs if sweep in selected],
-                        campaign=campaign.name)
+        plans = [plan for sweep, _, plan in runs if sweep in selected]
+        if args.resume:  # what a resume would run: finished sweeps and trials left out
+            plans = _left_to_run(plans, archive.finished(campaign, state), archive,
+                                 tracking_uri_of(args))
+        return _dry_run(args, plans, campaign=campaign.name)
     address = ray_address(args)
     if not address:
         check_datasets((plan.suite, plan.tasks) for _, _, plan in runs)
-    storage = writable_folder(args.storage or "runs/ray", "--storage")
-    reports = storage.parent / "reports"
-    report_dir = writable_folder(args.report_dir or reports / campaign.name, "--report-dir")
-    state = CampaignState(storage, campaign.name)
-    archive = CampaignArchive(report_dir)
+    writable_folder(storage, "--storage")
+    writable_folder(report_dir, "--report-dir")
     started = (state.exists or archive.experiments(campaign)
                or any((storage / s.experiment).exists() for s in campaign.sweeps))
     if args.resume and not started:
@@ -219,6 +225,19 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
     if not ran and finished:
         write_report(tracking_uri, campaign.in_order(finished), report_dir)
     return status
+
+
+def _left_to_run(plans: list[SweepPlan], finished: list[str], archive: Any, tracking_uri: str
+                 ) -> list[SweepPlan]:
+    """``--resume --dry-run`` of a campaign: of each sweep not finished, the trials a resume
+    would still run (``CampaignArchive.trials_left``); nothing is restored or written."""
+    left = []
+    for plan in plans:
+        if plan.experiment not in finished:
+            trials = (plan.trials if plan.search is not None else
+                      archive.trials_left(plan.experiment, plan.trials, tracking_uri))
+            left.append(replace(plan, trials=trials))
+    return left
 
 
 def _dry_run(args: argparse.Namespace, plans: list[SweepPlan], campaign: str | None = None

@@ -119,6 +119,40 @@ def test_dry_run_prints_trials_and_an_estimate_and_starts_nothing(tmp_path, caps
     assert "3 from cached probes, 0 probed now" in capsys.readouterr().out
 
 
+def test_a_resumes_dry_run_counts_only_what_is_left(tmp_path, capsys, monkeypatch):
+    """--resume --dry-run: a finished sweep (Ray's campaign state) and the finished trials of
+    another (its archive, caught while it ran; no store on this machine) are left out."""
+    from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID
+
+    from sweeps.campaign import CampaignState
+    from tracking import schema
+
+    monkeypatch.setenv("PREFORL_CACHE", str(tmp_path / "cache"))
+    path = write_campaign(tmp_path, TINY)
+    (tmp_path / "ray").mkdir()
+    CampaignState(tmp_path / "ray", "tiny").mark_finished("tiny-first")
+    done = "metaworld-button-press-preforl-sigma=0.01-seed0"
+    lines = [{"format": 1, "experiment": "tiny-second", "complete": False, "tags": {}}]
+    for run_id, tags in (("p", {schema.SWEEP: "tiny-second"}),
+                         ("c", {schema.TRIAL_KEY: done, MLFLOW_PARENT_RUN_ID: "p"})):
+        lines.append({"run_id": run_id, "run_name": run_id, "status": "FINISHED",
+                      "start_time": 1, "end_time": 2, "params": {}, "tags": tags,
+                      "metrics": {}})
+    runs = tmp_path / "report" / "runs"
+    runs.mkdir(parents=True)
+    (runs / "tiny-second.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
+    argv = ["--campaign", str(path), "--dry-run", "--storage", str(tmp_path / "ray"),
+            "--report-dir", str(tmp_path / "report"),
+            "--tracking-uri", f"sqlite:///{tmp_path}/absent.db"]
+    assert main([*argv, "--resume"]) == 0
+    out = capsys.readouterr().out
+    assert "tiny-first" not in out and "sweep tiny-second: 1 trials" in out
+    assert "metaworld-button-press-preforl-sigma=0.05-seed0" in out and done not in out
+    assert "tiny: 1 trials" in out
+    assert not (tmp_path / "absent.db").exists()  # a dry run creates no store
+    assert main(argv) == 0 and "tiny: 3 trials" in capsys.readouterr().out  # without --resume
+
+
 def test_the_estimate_uses_what_finished_trials_of_a_kind_took(tmp_path, monkeypatch):
     """Two finished trials' own seconds replace the probe: per step, their training seconds
     over their steps; per episode, their evaluation seconds times the jobs that played them

@@ -37,7 +37,8 @@ from tracking.mlflow_logger import (
 )
 
 __all__ = ["FORMAT", "archive_folder", "archive_is_complete", "archive_path",
-           "export_experiment", "finished_trials", "restore_experiment"]
+           "archived_finished_trials", "export_experiment", "finished_trials",
+           "restore_experiment"]
 
 FORMAT = 1  # the file's layout version, in its first line
 _METRICS_PER_BATCH = 900  # MLflow takes at most 1000 metrics, 100 params, 100 tags per batch
@@ -56,6 +57,13 @@ def finished_trials(client: MlflowClient, experiment: str) -> set[str]:
         return set()
     return {run.data.tags[schema.TRIAL_KEY] for run in search_all_runs(client, [found.experiment_id])
             if run.info.status == "FINISHED" and schema.TRIAL_KEY in run.data.tags}
+
+
+def archived_finished_trials(path: Path) -> set[str]:
+    """The trial keys of an archive's FINISHED trial runs (those a restore brings back)."""
+    _, records = _read(path)
+    return {r["tags"][schema.TRIAL_KEY] for r in records if r["status"] == "FINISHED"
+            and MLFLOW_PARENT_RUN_ID in r["tags"] and schema.TRIAL_KEY in r["tags"]}
 
 
 def archive_path(folder: Path, experiment: str) -> Path:
