@@ -4,10 +4,15 @@ at the trials' sizes, on this machine, from the best source there is:
 1. **finished trials** (``record_trial``): every sweep trial that ends adds its own training and
    evaluation seconds to the per-machine cache, so once a trial kind has run, its estimate is
    what such trials really took (episodes that ended at success included);
-2. else a **probe** measured in this process and cached: a few training steps on synthetic data
-   and ``_PROBE_STEPS`` env steps of a random policy, extrapolated to the episode's time limit (a
-   random policy never succeeds early, so for tasks that end at success this is an upper bound,
-   and a loose one: see docs/benchmarks.md).
+2. else finished trials of **kin kinds** (``_kin``): seconds per training step from trials of
+   the same suite and sizes on other tasks (a step's cost is the network's and the batch's),
+   seconds per episode from trials of the same task and observations with another algorithm
+   or setting (an episode's length is the task's and the policy's), else from those of the
+   suite's other tasks (their mean: nearer a trained policy's episodes than a probe's);
+3. else, for what kin left unknown, a **probe** measured in this process and cached: a few
+   training steps on synthetic data and ``_PROBE_STEPS`` env steps of a random policy,
+   extrapolated to the episode's time limit (a random policy never succeeds early, so for
+   tasks that end at success this is an upper bound, and a loose one: see docs/benchmarks.md).
 
 A trial's time is steps x step seconds + its evaluations' episodes x episode seconds (spread
 over its 1 + eval-worker jobs), plus a fixed start-up allowance; trials run as many at a time
@@ -54,7 +59,9 @@ class Calibration:
     step_seconds: float  # one training step
     episode_seconds: float  # one evaluation episode, in its lockstep job
     load: float  # a probe's 1-minute load average when measured (busy CPUs slow it); 0 else
-    source: str = "measured"  # "measured" now, "cached" probe, or "observed" in finished trials
+    # "measured" now, "cached" probe, "observed" in finished trials of the kind, or "kin": in
+    # those of kin kinds (a figure they leave unknown is probed, and labelled as the probe)
+    source: str = "measured"
 
 
 def calibrate(suite: Suite, task: str, config: TrainConfig, threads: int) -> Calibration:
@@ -62,11 +69,46 @@ def calibrate(suite: Suite, task: str, config: TrainConfig, threads: int) -> Cal
     else a probe measured now (and cached)."""
     cache = _read_cache()
     key = _key(suite, task, config, threads)
-    entry = cache.get(key, {})
-    observed = entry.get("observed", {})
+    observed = cache.get(key, {}).get("observed", {})
     if observed.get("steps", 0) > 0 and observed.get("episodes", 0) > 0:
         return Calibration(observed["train_s"] / observed["steps"],
                            observed["eval_job_s"] / observed["episodes"], 0.0, "observed")
+    step, episode = _kin(cache, key)
+    if step is not None and episode is not None:
+        return Calibration(step, episode, 0.0, "kin")
+    probe = _probe(suite, task, config, threads, cache.get(key, {}), key)
+    if step is None and episode is None:
+        return probe
+    return Calibration(probe.step_seconds if step is None else step,  # labelled as the probe
+                       probe.episode_seconds if episode is None else episode, probe.load,
+                       probe.source)
+
+
+def _kin(cache: dict[str, Any], key: str) -> tuple[float | None, float | None]:
+    """Seconds per training step and per evaluation episode from finished trials of kin kinds
+    (module docstring); None for a figure no such trial gives."""
+    suite, task, sizes, *machine = json.loads(key)
+    train_s, steps = 0.0, 0
+    episodes: dict[bool, list[float]] = {True: [0.0, 0], False: [0.0, 0]}  # same task or not
+    for other, entry in cache.items():
+        observed = entry.get("observed")
+        other_suite, other_task, other_sizes, *other_machine = json.loads(other)
+        if not observed or other_suite != suite or other_machine != machine:
+            continue
+        if other_sizes == sizes:  # the same network and batch on another task
+            train_s += observed["train_s"]
+            steps += observed["steps"]
+        if other_sizes["obs"] == sizes["obs"]:
+            share = episodes[other_task == task]
+            share[0] += observed["eval_job_s"]
+            share[1] += observed["episodes"]
+    seconds, count = episodes[True] if episodes[True][1] else episodes[False]
+    return train_s / steps if steps else None, seconds / count if count else None
+
+
+def _probe(suite: Suite, task: str, config: TrainConfig, threads: int, entry: dict[str, Any],
+           key: str) -> Calibration:
+    """The kind's probe: cached in ``entry``, else measured now and cached under ``key``."""
     if all(name in entry for name in _PROBE):
         return Calibration(entry["step_seconds"], entry["episode_seconds"], entry["load"],
                            "cached")
@@ -142,14 +184,16 @@ class Estimate:
         return (self.train_s + self.eval_s + self.start_s) / self.parallel
 
     def summary(self) -> str:
-        counts = {name: self.sources.get(name, 0) for name in ("observed", "cached", "measured")}
+        counts = {name: self.sources.get(name, 0)
+                  for name in ("observed", "kin", "cached", "measured")}
         probes = counts["cached"] + counts["measured"]
         cpus = os.cpu_count() or 1
         return (f"estimated wall time on this machine: {_hours(self.wall_s)} ({self.trials} trials, "
                 f"{self.parallel} at a time; trial time {_hours(self.train_s)} training, "
                 f"{_hours(self.eval_s)} evaluation, {_hours(self.start_s)} start-up at "
                 f"{TRIAL_START_S:g} s a trial); calibration of the trials: {counts['observed']} "
-                f"from finished trials of their kind, {counts['cached']} from cached probes, "
+                f"from finished trials of their kind, {counts['kin']} of kin kinds, "
+                f"{counts['cached']} from cached probes, "
                 f"{counts['measured']} probed now (cache {_cache_path()})"
                 + (". A probe counts evaluation episodes to their time limit: an upper bound "
                    "for tasks that end at success" if probes else "")

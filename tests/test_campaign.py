@@ -111,7 +111,8 @@ def test_dry_run_prints_trials_and_an_estimate_and_starts_nothing(tmp_path, caps
     assert "metaworld-button-press-preforl-sigma=0.05-seed0" in out
     assert "tiny: 3 trials" in out and "estimated wall time on this machine" in out
     # the two sigma trials share a kind (sizes, threads): the second reads the first's probe
-    assert "0 from finished trials of their kind, 1 from cached probes, 2 probed now" in out
+    assert ("0 from finished trials of their kind, 0 of kin kinds, 1 from cached probes, "
+            "2 probed now") in out
     assert (tmp_path / "cache" / "calibration.json").exists()
     assert not ray.is_initialized() and not (tmp_path / "ray").exists()
     assert not (tmp_path / "datasets").exists()  # no dataset was generated either
@@ -173,6 +174,7 @@ def test_the_estimate_uses_what_finished_trials_of_a_kind_took(tmp_path, monkeyp
                  eval_seconds=3.0, episodes=12, eval_jobs=1)
     record_trial(suite, "button-press", config, 1, train_seconds=2.0, steps=100,
                  eval_seconds=1.0, episodes=4, eval_jobs=2)  # a retried attempt's share
+    create = Trainer.create
     monkeypatch.setattr(Trainer, "create", None)  # a probe would fail
     calibration = calibrate(suite, "button-press", config, 1)
     assert calibration.source == "observed"
@@ -185,8 +187,26 @@ def test_the_estimate_uses_what_finished_trials_of_a_kind_took(tmp_path, monkeyp
     assert estimate.wall_s == pytest.approx((6.0 + 3.75 + TRIAL_START_S) / 2)
     assert estimate.parallel == 2
     summary = estimate.summary()
-    assert "1 from finished trials of their kind, 0 from cached probes, 0 probed now" in summary
+    assert ("1 from finished trials of their kind, 0 of kin kinds, 0 from cached probes, "
+            "0 probed now") in summary
     assert "upper bound" not in summary  # what a probe's figure is, not an observed one
+
+    # kin kinds: PREFORL on button-press takes its episodes from BC's there (same task and
+    # observations), BC on door-open its steps from BC's on button-press (same sizes), and a
+    # task no trial ran its episodes from the suite's tasks that did
+    preforl = config.replace(algo="preforl")
+    monkeypatch.setattr(Trainer, "create", create)  # its steps: no kin yet, so a probe
+    kin = calibrate(suite, "button-press", preforl, 1)
+    assert kin.episode_seconds == pytest.approx(5.0 / 16) and kin.source == "measured"
+    record_trial(suite, "door-open", preforl, 1, train_seconds=9.0, steps=300,
+                 eval_seconds=1.5, episodes=6, eval_jobs=1)
+    assert calibrate(suite, "button-press", preforl, 1).step_seconds == pytest.approx(0.03)
+    assert calibrate(suite, "button-press", preforl, 1).source == "kin"
+    door = calibrate(suite, "door-open", config, 1)
+    assert door.source == "kin" and door.step_seconds == pytest.approx(8.0 / 400)
+    assert door.episode_seconds == pytest.approx(1.5 / 6)
+    hammer = calibrate(suite, "hammer", config, 1)  # no hammer trial: the suite's other tasks
+    assert hammer.source == "kin" and hammer.episode_seconds == pytest.approx(6.5 / 22)
 
 
 def test_a_killed_campaign_resumes_with_one_finished_run_per_trial(tmp_path):
