@@ -214,7 +214,8 @@ class MlflowSweepCallback(tune.Callback):
         from tracking.archive import export_experiment
 
         try:
-            export_experiment(self.parent.client, self.experiment, cast(Path, self.archive))
+            export_experiment(self.parent.client, self.experiment, cast(Path, self.archive),
+                              reuse=True)
         except OSError as error:  # the sweep goes on; its runs are in the store
             log.warning("could not write the archive of %s in %s (%s)", self.experiment,
                         self.archive, error)

@@ -121,6 +121,31 @@ def test_a_deleted_run_is_left_out_of_the_archive_and_the_finished_trials(tmp_pa
     assert finished_trials(source, "sweep-x") == {"trial-1"}
 
 
+def test_a_rewritten_archive_reads_again_only_the_histories_of_runs_not_ended_alike(
+        tmp_path, monkeypatch):
+    """A campaign rewrites a sweep's archive at every trial's end: the metric histories of runs
+    that had ended (same status and end time) come from the file, the others from the store."""
+    source = _sweep_store(f"sqlite:///{tmp_path}/a.db")
+    first = export_experiment(source, "sweep-x", tmp_path / "runs").read_text()
+    read = []
+    history = source.get_metric_history
+    monkeypatch.setattr(source, "get_metric_history",
+                        lambda run_id, key: read.append(run_id) or history(run_id, key))
+    path = export_experiment(source, "sweep-x", tmp_path / "runs", reuse=True)
+    assert path.read_text() == first and read == []  # every run had ended: no history read
+    exp = source.get_experiment_by_name("sweep-x").experiment_id
+    runs = {r.info.run_name: r.info.run_id for r in search_all_runs(source, [exp])}
+    source.update_run(runs["trial-0"], status="RUNNING")  # a resumed trial
+    source.log_metric(runs["trial-0"], schema.SCORE, 55.0, timestamp=6_000, step=20)
+    record = {json.loads(line)["run_name"]: json.loads(line) for line in
+              export_experiment(source, "sweep-x", tmp_path / "runs",
+                                reuse=True).read_text().splitlines()[1:]}
+    assert sorted(read) == [runs["trial-0"]] * 2  # its two metrics, from the store
+    assert record["trial-0"]["metrics"][schema.SCORE][-1] == [20, 55.0, 6_000]
+    assert export_experiment(source, "sweep-x", tmp_path / "b").read_text() == \
+        (tmp_path / "runs" / "sweep-x.jsonl").read_text()  # the same as a full export
+
+
 def test_search_all_runs_reads_every_page_and_stops_at_a_limit(tmp_path, monkeypatch):
     client = _sweep_store(f"sqlite:///{tmp_path}/a.db")
     exp = client.get_experiment_by_name("sweep-x").experiment_id

@@ -72,12 +72,14 @@ def archive_path(folder: Path, experiment: str) -> Path:
 
 
 def export_experiment(client: MlflowClient, experiment: str, folder: Path, *,
-                      complete: bool = False) -> Path:
+                      complete: bool = False, reuse: bool = False) -> Path:
     """Writes every run of ``experiment`` but the deleted ones to ``folder/EXPERIMENT.jsonl``
     (replaced atomically): a first line naming the experiment and its tags, then one line per
     run, ordered by start time and name so that exporting the same runs twice gives the same
     file. ``complete``: the sweep has finished (a campaign's archive of a sweep still running
-    says False)."""
+    says False). ``reuse``: the metric histories of runs that had ended, with the same status
+    and end time, when the file there was last written are taken from it instead of the
+    store (a sweep's archive rewritten at every trial's end reads each history once)."""
     found = client.get_experiment_by_name(experiment)
     if found is None:
         raise TrackingError(f"no experiment {experiment!r} at "
@@ -85,10 +87,12 @@ def export_experiment(client: MlflowClient, experiment: str, folder: Path, *,
     runs = search_all_runs(client, [found.experiment_id])
     runs.sort(key=lambda run: (run.info.start_time or 0, run.info.run_name or "",
                                run.info.run_id))
+    path = archive_path(folder, experiment)
+    ended = _ended_runs(path, experiment) if reuse else {}
     lines = [{"format": FORMAT, "experiment": experiment, "complete": complete,
               "tags": dict(found.tags)}]
-    lines += [_run_record(client, run) for run in runs]
-    path = archive_path(folder, experiment)
+    lines += [_run_record(client, run, ended.get(
+        (run.info.run_id, run.info.status, run.info.end_time))) for run in runs]
     folder.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text("".join(json.dumps(line, sort_keys=True) + "\n" for line in lines))
@@ -150,11 +154,27 @@ def restore_experiment(client: MlflowClient, path: Path) -> str | None:
     return name
 
 
-def _run_record(client: MlflowClient, run: Run) -> dict[str, Any]:
-    metrics = {}
-    for key in sorted(run.data.metrics):
-        history = client.get_metric_history(run.info.run_id, key)
-        metrics[key] = sorted([m.step, m.value, m.timestamp] for m in history)
+def _ended_runs(path: Path, experiment: str) -> dict[tuple[str, str, int], dict[str, Any]]:
+    """The metric histories of the runs an archive holds ended (not RUNNING), by (run id,
+    status, end time); none when there is no readable archive of ``experiment`` there."""
+    try:
+        header, records = _read(path)
+    except PreforlError:
+        return {}
+    if header["experiment"] != experiment:
+        return {}
+    return {(r["run_id"], r["status"], r["end_time"]): r["metrics"] for r in records
+            if r["status"] != "RUNNING" and r["end_time"] is not None}
+
+
+def _run_record(client: MlflowClient, run: Run, metrics: dict[str, Any] | None = None
+                ) -> dict[str, Any]:
+    """An exported run; ``metrics``: its histories as an earlier export read them."""
+    if metrics is None or set(metrics) != set(run.data.metrics):
+        metrics = {}
+        for key in sorted(run.data.metrics):
+            history = client.get_metric_history(run.info.run_id, key)
+            metrics[key] = sorted([m.step, m.value, m.timestamp] for m in history)
     return {"run_id": run.info.run_id, "run_name": run.info.run_name,
             "status": run.info.status, "start_time": run.info.start_time,
             "end_time": run.info.end_time, "params": dict(run.data.params),
