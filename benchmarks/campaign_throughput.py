@@ -5,8 +5,11 @@ sum of its trials' own compute time (training + evaluation seconds each trial re
     python benchmarks/campaign_throughput.py ~/.cache/preforl-campaign/cpu/ray/cpu-* --json
 
 Reads each trial folder's ``result.json`` (one line per report). Overhead = 1 - compute /
-(wall x concurrency), where concurrency is the most trials that ran at once; a trial's own
-overhead (start-up, dataset load, checkpoints, reporting) is its run time minus its compute.
+(active wall x concurrency), where concurrency is the most trials that ran at once and the
+active wall is the wall time less the stops: spans in which no trial was running (between a
+report and a trial's next one, gaps longer than ``STOP_GAP_S`` count as stopped: a campaign
+stopped and resumed later); a trial's own overhead (start-up, dataset load, checkpoints,
+reporting) is its run time minus its compute.
 A trial is counted as finished when it reported its last step (``step`` = its config's
 ``steps``; a search trial, whose steps its profile sets, when it reached the longest trial's
 step: trials a scheduler stopped early are not finished). A search trial's compute is the sum
@@ -20,6 +23,8 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+STOP_GAP_S = 600.0  # a trial silent this long between two reports was stopped, not slow
+
 
 @dataclass(frozen=True)
 class TrialTimes:
@@ -30,6 +35,8 @@ class TrialTimes:
     run: float  # Tune's time_total_s at the last report (retries add theirs)
     step: int  # its last report's step
     steps: int | None  # its budget (config steps), None where the profile sets it (searches)
+    # when it was running: its reports' spans, joined where the gap between them is short
+    spans: tuple[tuple[float, float], ...] = ()
 
 
 def _compute(report: dict) -> float:
@@ -47,7 +54,32 @@ def trial_times(folder: Path) -> TrialTimes | None:
     steps = int(spec.get("values", {}).get("steps", 0) or 0) or None
     return TrialTimes(folder.name, lines[0]["timestamp"] - lines[0]["time_this_iter_s"],
                       lines[-1]["timestamp"], sum(_compute(r) for r in lines),
-                      lines[-1]["time_total_s"], int(lines[-1]["step"]), steps)
+                      lines[-1]["time_total_s"], int(lines[-1]["step"]), steps,
+                      running_spans(lines))
+
+
+def running_spans(reports: list[dict]) -> tuple[tuple[float, float], ...]:
+    """A trial's reports as the spans it was running: each report covers its own iteration
+    (``time_this_iter_s`` up to its ``timestamp``), and the gap to the next report is bridged
+    unless it is longer than ``STOP_GAP_S`` (the trial was stopped there)."""
+    spans: list[list[float]] = []
+    for report in reports:
+        start, end = report["timestamp"] - report["time_this_iter_s"], report["timestamp"]
+        if spans and start - spans[-1][1] <= STOP_GAP_S:
+            spans[-1][1] = max(spans[-1][1], end)
+        else:
+            spans.append([start, end])
+    return tuple((a, b) for a, b in spans)
+
+
+def active_wall(trials: list[TrialTimes]) -> float:
+    """Seconds in which at least one trial was running (the union of their spans)."""
+    total, reach = 0.0, float("-inf")
+    for start, end in sorted(span for t in trials for span in t.spans):
+        if end > reach:
+            total += end - max(start, reach)
+            reach = end
+    return total
 
 
 def concurrency(trials: list[TrialTimes]) -> int:
@@ -67,12 +99,14 @@ def summary(experiments: list[Path]) -> dict[str, float]:
     budget = max(t.step for t in trials)  # where no trial says its own: the longest one's
     finished = [t for t in trials if t.step >= (t.steps or budget)]
     wall = max(t.end for t in trials) - min(t.start for t in trials)
+    active = active_wall(trials)
     parallel = concurrency(trials)
     compute = sum(t.compute for t in trials)
     return {"trials_reported": len(trials), "trials_finished": len(finished),
-            "wall_s": wall, "concurrency": parallel, "compute_s": compute,
-            "trials_per_hour": 3600 * len(finished) / wall if wall else 0.0,
-            "overhead": 1 - compute / (wall * parallel) if wall else 0.0,
+            "wall_s": wall, "stopped_s": wall - active, "concurrency": parallel,
+            "compute_s": compute,
+            "trials_per_hour": 3600 * len(finished) / active if active else 0.0,
+            "overhead": 1 - compute / (active * parallel) if active else 0.0,
             "mean_trial_run_s": sum(t.run for t in finished) / max(len(finished), 1),
             "mean_trial_compute_s": sum(t.compute for t in finished) / max(len(finished), 1)}
 
