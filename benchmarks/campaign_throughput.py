@@ -6,14 +6,13 @@ sum of its trials' own compute time (training + evaluation seconds each trial re
 
 Reads each trial folder's ``result.json`` (one line per report). Overhead = 1 - compute /
 (active wall x concurrency), where concurrency is the most trials that ran at once and the
-active wall is the wall time less the stops: spans in which no trial was running (between a
-report and a trial's next one, gaps longer than ``STOP_GAP_S`` count as stopped: a campaign
-stopped and resumed later); a trial's own overhead (start-up, dataset load, checkpoints,
-reporting) is its run time minus its compute.
-A trial is counted as finished when it reported its last step (``step`` = its config's
-``steps``; a search trial, whose steps its profile sets, when it reached the longest trial's
-step: trials a scheduler stopped early are not finished). A search trial's compute is the sum
-over its members (its seeds).
+active wall is the wall time less the stops: spans longer than ``STOP_GAP_S`` in which no
+trial was running (a trial's reports more than that apart count as not running between them:
+a campaign stopped and resumed later); a trial's own overhead (start-up, dataset load,
+checkpoints, reporting) is its run time minus its compute. A trial is counted as finished
+when it reported its last step (``step`` = its config's ``steps``; a search trial, whose
+steps its profile sets, when it reached the longest trial's step: trials a scheduler stopped
+early are not finished). A search trial's compute is the sum over its members (its seeds).
 """
 
 from __future__ import annotations
@@ -72,18 +71,22 @@ def running_spans(reports: list[dict]) -> tuple[tuple[float, float], ...]:
     return tuple((a, b) for a, b in spans)
 
 
-def active_wall(trials: list[TrialTimes]) -> float:
-    """Seconds in which at least one trial was running (the union of their spans)."""
-    total, reach = 0.0, float("-inf")
+def stopped_time(trials: list[TrialTimes]) -> float:
+    """Seconds of the spans longer than ``STOP_GAP_S`` in which no trial was running (the
+    gaps between the union of their spans); shorter ones (trials starting) are overhead."""
+    stopped, reach = 0.0, None
     for start, end in sorted(span for t in trials for span in t.spans):
-        if end > reach:
-            total += end - max(start, reach)
-            reach = end
-    return total
+        if reach is not None and start - reach > STOP_GAP_S:
+            stopped += start - reach
+        reach = end if reach is None else max(reach, end)
+    return stopped
 
 
 def concurrency(trials: list[TrialTimes]) -> int:
-    events = sorted([(t.start, 1) for t in trials] + [(t.end, -1) for t in trials])
+    """The most trials running at once. Report timestamps are whole seconds, so a trial that
+    starts in its process within a second of the previous one's last report (a reused
+    process) does not count as running beside it."""
+    events = sorted([(t.start, 1) for t in trials] + [(t.end - 1.0, -1) for t in trials])
     running = most = 0
     for _, change in events:
         running += change
@@ -99,7 +102,7 @@ def summary(experiments: list[Path]) -> dict[str, float]:
     budget = max(t.step for t in trials)  # where no trial says its own: the longest one's
     finished = [t for t in trials if t.step >= (t.steps or budget)]
     wall = max(t.end for t in trials) - min(t.start for t in trials)
-    active = active_wall(trials)
+    active = wall - stopped_time(trials)
     parallel = concurrency(trials)
     compute = sum(t.compute for t in trials)
     return {"trials_reported": len(trials), "trials_finished": len(finished),

@@ -307,7 +307,10 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
             runnable, param_space=space,
             tune_config=tune.TuneConfig(
                 trial_name_creator=lambda trial: trial.config["spec"]["key"],
-                trial_dirname_creator=lambda trial: trial.config["spec"]["key"]),
+                trial_dirname_creator=lambda trial: trial.config["spec"]["key"],
+                # a trial's process runs the next trial of its resources: its start (torch,
+                # MuJoCo, Ray imports: about 9 s here) is paid once, not per trial
+                reuse_actors=True),
             run_config=tune.RunConfig(
                 name=experiment, storage_path=str(storage), callbacks=[callback, *loggers],
                 progress_reporter=reporter,

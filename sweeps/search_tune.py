@@ -137,7 +137,7 @@ def build_tuner(args: argparse.Namespace, plan: SearchPlan, experiment: str, sto
         tune_config=tune.TuneConfig(
             metric=OBJECTIVE, mode="max", search_alg=searcher(plan), scheduler=sched,
             num_samples=plan.num_samples, trial_name_creator=_trial_name,
-            trial_dirname_creator=_trial_name),
+            trial_dirname_creator=_trial_name, reuse_actors=True),  # as sweeps/run.py's
         run_config=tune.RunConfig(
             name=experiment, storage_path=str(storage), callbacks=callbacks,
             progress_reporter=reporter,

@@ -40,3 +40,13 @@ def test_a_stop_is_left_out_of_the_wall_time_and_the_overhead(tmp_path):
     assert figures["concurrency"] == 2 and figures["compute_s"] == 6 * 120
     assert figures["overhead"] == pytest.approx(1 - 720 / (400 * 2))
     assert figures["trials_per_hour"] == pytest.approx(3600 * 2 / 400)
+
+
+def test_a_trial_starting_in_its_reused_process_as_the_last_one_reports_is_not_a_third(
+        tmp_path):
+    """Report timestamps are whole seconds: the next trial in a reused process may seem to
+    start a fraction of a second before the previous one's last report."""
+    trial(tmp_path, "a", [(100, 100, 1), (200, 100, 2), (300, 100, 3)])
+    trial(tmp_path, "b", [(100, 100, 1), (200, 100, 2), (300, 100, 3)])
+    trial(tmp_path, "c", [(399.6, 100, 1), (500, 100, 2), (600, 100, 3)])  # after a, reused
+    assert throughput.summary([tmp_path])["concurrency"] == 2

@@ -142,6 +142,31 @@ def test_small_ablation_sweep_logs_every_trial(local_ray, tmp_path, capsys):
         assert artifacts == ["checkpoint/checkpoint.pt"]
 
 
+def test_a_trial_in_a_reused_process_logs_what_it_logs_in_a_fresh_one(local_ray, tmp_path):
+    """Trials reuse their process (Tune's reuse_actors): BC run after PREFORL in one process
+    (one 2-CPU trial at a time) logs the same points, params and final checkpoint, bit for bit,
+    as BC alone in a process of its own."""
+    from tests import chaos
+
+    argv = [*TINY, "--num-cpus", "2", "--cpus-per-trial", "2", "--seeds", "1",
+            "--experiment", chaos.EXPERIMENT]
+    records, pids = {}, {}
+    for name, algos in (("after", "preforl,bc"), ("alone", "bc")):
+        uri = f"sqlite:///{tmp_path}/{name}.db"
+        assert main([*argv, "--algos", algos, "--tracking-uri", uri,
+                     "--storage", str(tmp_path / name)]) == 0
+        records[name] = chaos.read_record(uri, tmp_path / f"{name}-artifacts")
+        pids[name] = {json.loads(line)["pid"] for result in
+                      (tmp_path / name / chaos.EXPERIMENT).glob("*/result.json")
+                      for line in result.read_text().splitlines()}
+    assert len(pids["after"]) == 1 and pids["after"] != pids["alone"]  # reused; then fresh
+    key = "metaworld-button-press-bc-seed0"
+    after, alone = records["after"], records["alone"]
+    assert after.histories[key] == alone.histories[key] and after.histories[key]["eval/score"]
+    assert after.params[key] == alone.params[key]
+    assert chaos._same(after.checkpoints[key], alone.checkpoints[key])
+
+
 def test_resume_of_a_sweep_killed_before_tune_saved_its_state(local_ray, tmp_path):
     """A driver killed between Tune creating the sweep's folder (``tuner.pkl``) and its first
     state save: Tune cannot restore that (its restored trials had no config: KeyError 'spec'),
