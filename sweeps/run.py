@@ -13,7 +13,7 @@ import os
 import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -54,6 +54,9 @@ from sweeps.space import (  # noqa: E402
 )
 from tracking.mlflow_logger import DEFAULT_TRACKING_URI  # noqa: E402
 from tracking.ui import ui_lines  # noqa: E402
+
+if TYPE_CHECKING:
+    from sweeps.campaign import CampaignArchive
 
 __all__ = ["SweepPlan", "main", "parser", "plan_sweep", "run_campaign",
            "run_sweep", "tune_state_saved"]
@@ -227,8 +230,8 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
     return status
 
 
-def _left_to_run(plans: list[SweepPlan], finished: list[str], archive: Any, tracking_uri: str
-                 ) -> list[SweepPlan]:
+def _left_to_run(plans: list[SweepPlan], finished: list[str], archive: CampaignArchive,
+                 tracking_uri: str) -> list[SweepPlan]:
     """``--resume --dry-run`` of a campaign: of each sweep not finished, the trials a resume
     would still run (``CampaignArchive.trials_left``); nothing is restored or written."""
     left = []
