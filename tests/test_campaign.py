@@ -209,36 +209,6 @@ def test_the_estimate_uses_what_finished_trials_of_a_kind_took(tmp_path, monkeyp
     assert hammer.source == "kin" and hammer.episode_seconds == pytest.approx(6.5 / 22)
 
 
-def test_a_killed_campaign_resumes_with_one_finished_run_per_trial(tmp_path):
-    uri = f"sqlite:///{tmp_path}/mlflow.db"
-    env = driver_env(tmp_path)
-    # the second sweep's trials run 20 evaluation points, so the kill lands inside it
-    head, _, tail = TINY.rpartition(TINY_SET)
-    path = write_campaign(tmp_path, head + TINY_SET.replace("steps = 30", "steps = 300") + tail)
-    argv = [sys.executable, "sweeps/run.py", "--campaign", str(path), "--num-cpus", "2",
-            "--storage", str(tmp_path / "ray"), "--tracking-uri", uri]
-    start_and_stop(argv, env, tmp_path / "ray" / "tiny-second", "*/checkpoint_000000")
-    again = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
-    assert again.returncode == 2 and "pass --resume" in again.stderr
-    resumed = subprocess.run([*argv, "--resume"], cwd=ROOT, env=env, capture_output=True,
-                             text=True, timeout=600)
-    assert resumed.returncode == 0, resumed.stderr[-3000:]
-    assert "sweep 1/2 first: finished before, skipped" in resumed.stdout
-    assert "sweep 2/2 second (2 trials, resumed)" in resumed.stdout
-    client = MlflowClient(uri)
-    names = {}
-    for experiment in ("tiny-first", "tiny-second"):
-        runs = client.search_runs([client.get_experiment_by_name(experiment).experiment_id])
-        kids = [r for r in runs if "trial_key" in r.data.tags]
-        assert all(r.info.status == "FINISHED" for r in kids)
-        names[experiment] = sorted(r.info.run_name for r in kids)
-    assert names == {"tiny-first": ["metaworld-button-press-bc-seed0"],
-                     "tiny-second": ["metaworld-button-press-preforl-sigma=0.01-seed0",
-                                     "metaworld-button-press-preforl-sigma=0.05-seed0"]}
-    report = (tmp_path / "reports" / "tiny" / "report.md").read_text()
-    assert "tiny-first" in report and "tiny-second" in report
-
-
 def _stops_its_driver(config):
     """With a driver to stop, trial 0 reports, then signals it as Ctrl-C would (SIGUSR1: Tune's
     same handler, without pytest's KeyboardInterrupt) and waits to be stopped; without one,
@@ -287,28 +257,38 @@ def test_a_sweep_stopped_before_its_trials_ended_is_not_finished(local_ray, tmp_
         assert all(r.metrics["step"] == 1 for r in grid if r.error is None)
 
 
-def test_a_campaign_on_a_new_machine_resumes_from_the_runs_its_report_folder_kept(tmp_path):
-    """The first sweep runs alone (``--only first``); the machine is lost while the second
-    runs, after its first trial ended: the MLflow store and Ray storage go, the report folder
-    (committed) stays. ``--resume`` restores both sweeps' runs from the folder's archive,
-    skips the first sweep, and of the second runs only the trial that had not finished."""
+def _trial_runs(uri: str, experiment: str) -> list:
+    client = MlflowClient(uri)
+    runs = client.search_runs([client.get_experiment_by_name(experiment).experiment_id])
+    return [r for r in runs if "trial_key" in r.data.tags]
+
+
+def test_a_killed_campaign_resumes_here_and_on_a_new_machine(tmp_path):
+    """The first sweep runs alone (``--only first``); the campaign is SIGKILLed while the
+    second runs, after its first trial ended. Here (store and Ray storage kept) ``--resume``
+    ends with exactly one finished run per trial. On a new machine (neither kept, only the
+    report folder, committed, as it was at the kill) ``--resume`` restores both sweeps' runs
+    from the folder's archive, skips the first sweep, and of the second runs only the trial
+    that had not finished."""
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     env = driver_env(tmp_path)
     head, _, tail = TINY.rpartition(TINY_SET)  # the second sweep's trials run long enough
     path = write_campaign(tmp_path, head + TINY_SET.replace("steps = 30", "steps = 120") + tail)
     results = tmp_path / "results"
-    argv = [sys.executable, "sweeps/run.py", "--campaign", str(path), "--num-cpus", "1",
-            "--storage", str(tmp_path / "ray"), "--tracking-uri", uri, "--report-dir",
+    argv = [sys.executable, "sweeps/run.py", "--campaign", str(path), "--num-cpus", "1"]
+    here = [*argv, "--storage", str(tmp_path / "ray"), "--tracking-uri", uri, "--report-dir",
             str(results)]
-    first = subprocess.run([*argv, "--only", "first"], cwd=ROOT, env=env, capture_output=True,
+    first = subprocess.run([*here, "--only", "first"], cwd=ROOT, env=env, capture_output=True,
                            text=True, timeout=600)
     assert first.returncode == 0, first.stderr[-3000:]
     assert "sweep 2/2 second: not in --only, left for a later run" in first.stdout
     assert sorted(p.name for p in (results / "runs").iterdir()) == ["tiny-first.jsonl"]
     assert "tiny-first" in (results / "report.md").read_text()
     # one trial at a time: the second sweep's archive appears when its first trial ends
-    start_and_stop([*argv, "--resume"], env, results / "runs", "tiny-second.jsonl")
-    caught = [json.loads(line) for line in (results / "runs" / "tiny-second.jsonl")
+    start_and_stop([*here, "--resume"], env, results / "runs", "tiny-second.jsonl")
+    committed = tmp_path / "committed"  # the report folder as a commit at the kill kept it
+    shutil.copytree(results, committed)
+    caught = [json.loads(line) for line in (committed / "runs" / "tiny-second.jsonl")
               .read_text().splitlines()]
     assert caught[0]["complete"] is False
     done = [r["run_name"] for r in caught[1:] if "trial_key" in r["tags"]
@@ -316,12 +296,29 @@ def test_a_campaign_on_a_new_machine_resumes_from_the_runs_its_report_folder_kep
     assert len(done) == 1
     scores = {r["run_name"]: r["metrics"]["eval/score"][-1][1]
               for r in caught[1:] if r["run_name"] in done}
+    again = subprocess.run(here, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert again.returncode == 2 and "pass --resume" in again.stderr
 
-    shutil.rmtree(tmp_path / "ray")
-    (tmp_path / "mlflow.db").unlink()
-    again = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    resumed = subprocess.run([*here, "--resume"], cwd=ROOT, env=env, capture_output=True,
+                             text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "sweep 1/2 first: finished before, skipped" in resumed.stdout
+    assert "sweep 2/2 second (2 trials, resumed)" in resumed.stdout
+    names = {e: sorted(r.info.run_name for r in _trial_runs(uri, e) if r.info.status ==
+                       "FINISHED") for e in ("tiny-first", "tiny-second")}
+    assert names == {"tiny-first": ["metaworld-button-press-bc-seed0"],
+                     "tiny-second": ["metaworld-button-press-preforl-sigma=0.01-seed0",
+                                     "metaworld-button-press-preforl-sigma=0.05-seed0"]}
+    assert all(len(_trial_runs(uri, e)) == len(names[e]) for e in names)
+    report = (results / "report.md").read_text()
+    assert "tiny-first" in report and "tiny-second" in report
+
+    new_uri = f"sqlite:///{tmp_path}/new-machine.db"
+    new = [*argv, "--storage", str(tmp_path / "new-ray"), "--tracking-uri", new_uri,
+           "--report-dir", str(committed)]
+    again = subprocess.run(new, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
     assert again.returncode == 2 and "pass --resume" in again.stderr  # the archive is a start
-    resumed = subprocess.run([*argv, "--resume"], cwd=ROOT, env=env, capture_output=True,
+    resumed = subprocess.run([*new, "--resume"], cwd=ROOT, env=env, capture_output=True,
                              text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     for experiment in ("tiny-first", "tiny-second"):
@@ -330,16 +327,14 @@ def test_a_campaign_on_a_new_machine_resumes_from_the_runs_its_report_folder_kep
     assert ("sweep 2/2 second: 1 of its 2 trials finished before (their runs are in the "
             "store), 1 to run") in resumed.stdout
     assert "sweep 2/2 second (1 trials)" in resumed.stdout
-    client = MlflowClient(uri)
     for experiment, trials in (("tiny-first", 1), ("tiny-second", 2)):
-        runs = client.search_runs([client.get_experiment_by_name(experiment).experiment_id])
-        kids = [r for r in runs if "trial_key" in r.data.tags]
+        kids = _trial_runs(new_uri, experiment)
         assert len(kids) == trials and all(r.info.status == "FINISHED" for r in kids)
         if experiment == "tiny-second":  # the restored trial was not trained again
             assert {r.info.run_name: r.data.metrics["eval/score"] for r in kids
                     if r.info.run_name in scores} == scores
     for name in ("tiny-first", "tiny-second"):
-        header = json.loads((results / "runs" / f"{name}.jsonl").read_text().splitlines()[0])
+        header = json.loads((committed / "runs" / f"{name}.jsonl").read_text().splitlines()[0])
         assert header["complete"] is True
-    report = (results / "report.md").read_text()
+    report = (committed / "report.md").read_text()
     assert "tiny-first" in report and "tiny-second" in report

@@ -270,8 +270,10 @@ def test_failing_trial_is_reported_and_the_others_finish(local_ray, tmp_path, ca
     assert "seed 1 is broken on purpose" in failed.data.tags["error"]
 
 
-@pytest.mark.parametrize("stop", [  # Ctrl-C's path is the longer one: slow (pytest -m slow)
-    signal.SIGKILL, pytest.param(signal.SIGINT, marks=pytest.mark.slow)], ids=["SIGKILL", "SIGINT"])
+# slow (pytest -m slow): the default run SIGKILLs a sweep's driver and resumes it in the chaos
+# short form (tests/test_chaos.py) and in a campaign's second sweep (tests/test_campaign.py)
+@pytest.mark.slow
+@pytest.mark.parametrize("stop", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "SIGINT"])
 def test_killed_sweep_resumes_with_one_run_per_trial(tmp_path, stop):
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     env = driver_env(tmp_path)
