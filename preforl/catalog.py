@@ -63,17 +63,18 @@ class SuiteSpec:
     def profile_values(self, profile: str, obs: str = "state") -> Mapping[str, Any]:
         """The hyperparameters ``profile`` gives a run with ``obs`` observations (the image
         variant's profile for ``obs=image``)."""
-        profiles = self.profiles
-        if obs == "image":
-            if self.image_profiles is None:
-                with_images = ", ".join(name for name, spec in SUITES.items()
-                                        if spec.image_profiles)
-                raise SuiteError(f"suite {self.name} has state observations only; obs=image is "
-                                 f"available for: {with_images}")
-            profiles = self.image_profiles
+        self.check_obs(obs)
+        profiles = self.image_profiles if obs == "image" and self.image_profiles else self.profiles
         if profile not in profiles:
             raise SuiteError(f"unknown profile {profile!r}; valid profiles: {', '.join(PROFILES)}")
         return profiles[profile]
+
+    def check_obs(self, obs: str) -> None:
+        """Refuses ``obs=image`` for a suite with state observations only."""
+        if obs == "image" and self.image_profiles is None:
+            with_images = ", ".join(name for name, spec in SUITES.items() if spec.image_profiles)
+            raise SuiteError(f"suite {self.name} has state observations only; obs=image is "
+                             f"available for: {with_images}")
 
     def check_task(self, task: str) -> None:
         if task not in self.tasks:

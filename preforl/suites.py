@@ -47,8 +47,8 @@ class Suite(SuiteSpec):
         """This suite for ``obs`` (``state`` | ``image``)."""
         if obs != "image":
             return self
-        self.profile_values("paper", obs)  # a suite without images says so
-        assert self.image is not None
+        self.check_obs(obs)
+        assert self.image is not None  # a suite with image profiles has its image variant
         return self.image
 
     def eval_seeds(self, task: str, seed: int, n: int) -> list[int]:
