@@ -278,10 +278,10 @@ class CampaignArchive:
         return [e for e in campaign.experiments if archive_path(self.folder, e).is_file()
                 and (not complete or archive_is_complete(archive_path(self.folder, e)))]
 
-    def sync(self, campaign: Campaign, finished: list[str], tracking_uri: str) -> list[str]:
-        """The campaign's finished sweeps: those the Ray state marks and those archived
-        complete. Archived sweeps the store lacks are restored into it; finished ones not yet
-        archived complete (finished before archives were kept) are archived now."""
+    def sync(self, campaign: Campaign, state: CampaignState, tracking_uri: str) -> list[str]:
+        """The campaign's finished sweeps (``finished``), after restoring into the store the
+        archived sweeps it lacks and archiving the finished ones not yet archived complete
+        (finished before archives were kept)."""
         from tracking.archive import archive_path, export_experiment, restore_experiment
         from tracking.mlflow_logger import TrackingError, make_client
 
@@ -291,14 +291,14 @@ class CampaignArchive:
                 print(f"campaign {campaign.name}: {experiment} restored into the store from "
                       f"{archive_path(self.folder, experiment)}", flush=True)
         complete = self.experiments(campaign, complete=True)
-        for experiment in finished:
+        for experiment in state.finished():
             if experiment in campaign.experiments and experiment not in complete:
                 try:
                     export_experiment(client, experiment, self.folder, complete=True)
                 except TrackingError as error:  # the store lost it; Ray's state still counts
                     print(f"campaign {campaign.name}: {experiment} not archived: {error}",
                           file=sys.stderr, flush=True)
-        return campaign.in_order([*finished, *complete])
+        return self.finished(campaign, state)
 
     def trials_left(self, experiment: str, trials: list[TrialSpec], tracking_uri: str
                     ) -> list[TrialSpec]:

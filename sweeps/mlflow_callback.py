@@ -81,8 +81,7 @@ class MlflowSweepCallback(tune.Callback):
         self._outbox = Outbox(tracking_uri)
 
     def __getstate__(self) -> dict[str, Any]:  # Tune pickles callbacks with the experiment
-        return {**self.__dict__, "_runs": {}, "_parent": None,
-                "_outbox": Outbox(self.tracking_uri)}
+        return {**self.__dict__, "_runs": {}, "_parent": None, "_outbox": None}  # rebuilt
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         """``--resume`` unpickles the callback Tune saved when the sweep started, possibly by an

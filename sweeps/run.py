@@ -182,7 +182,7 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
         raise PreforlError(f"campaign {campaign.name!r} has already started in {storage} (or "
                            f"{archive.folder}); pass --resume to continue it")
     tracking_uri = checked_tracking_uri(args)
-    finished = archive.sync(campaign, state.finished(), tracking_uri)
+    finished = archive.sync(campaign, state, tracking_uri)
     start_ray(address, args.num_cpus)
     status, ran = 0, []
     for number, (sweep, sweep_args, plan) in enumerate(runs, 1):
