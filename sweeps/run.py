@@ -13,15 +13,15 @@ import os
 import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NoReturn
+from typing import TYPE_CHECKING, Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from preforl.algorithms import ALGORITHMS  # noqa: E402
-from preforl.catalog import PROFILES, SUITES  # noqa: E402
-from preforl.config import at_least, parse_assignments  # noqa: E402
+from preforl.config import parse_assignments  # noqa: E402
 from preforl.errors import ConfigError, PreforlError  # noqa: E402
 from preforl.suites import Suite, get_suite  # noqa: E402
+from sweeps.cli import campaign_parser, parser  # noqa: E402
 from sweeps.describe import (  # noqa: E402
     TABLE_METRICS,
     format_table,
@@ -39,20 +39,17 @@ from sweeps.preflight import (  # noqa: E402
     writable_folder,
 )
 from sweeps.search import (  # noqa: E402
-    add_search_arguments,
     check_grid_arguments,
     plan_search,
     planned_runs,
 )
 from sweeps.space import (  # noqa: E402
-    ABLATIONS,
     DEFAULT_SEEDS,
     QUICK_TASKS,
     TrialSpec,
     expand_trials,
     parse_grids,
 )
-from tracking.mlflow_logger import DEFAULT_TRACKING_URI  # noqa: E402
 from tracking.ui import ui_lines  # noqa: E402
 
 if TYPE_CHECKING:
@@ -147,7 +144,7 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
     runs = []
     for sweep in campaign.sweeps:
         try:
-            sweep_args = _campaign_parser().parse_args([*sweep.argv, "--experiment",
+            sweep_args = campaign_parser().parse_args([*sweep.argv, "--experiment",
                                                          sweep.experiment])
             plan = plan_sweep(sweep_args)
         except PreforlError as error:
@@ -343,73 +340,6 @@ def tune_state_saved(folder: Path) -> bool:
     restore (it keeps no search space there: the restored trials have no config), so
     ``--resume`` starts such a sweep anew in the same folder; MLflow finds its runs again."""
     return any(folder.glob("experiment_state-*.json"))
-
-
-def _gpus(text: str) -> float:
-    """GPUs per trial: a fraction of one GPU, or whole GPUs (what Ray can place)."""
-    value = at_least(0, float)(text)
-    if value > 1 and not value.is_integer():
-        raise argparse.ArgumentTypeError(f"must be at most 1 or a whole number, got {text}")
-    return value
-
-
-class _CampaignParser(argparse.ArgumentParser):
-    """Parses a campaign sweep's options: a bad one raises, naming it, instead of exiting."""
-
-    def error(self, message: str) -> NoReturn:
-        raise ConfigError(message)
-
-
-def _campaign_parser() -> argparse.ArgumentParser:
-    return parser(_CampaignParser)
-
-
-def parser(kind: type[argparse.ArgumentParser] = argparse.ArgumentParser
-           ) -> argparse.ArgumentParser:
-    p = kind(prog="python sweeps/run.py", description=(__doc__ or "").splitlines()[0])
-    p.add_argument("--suite", choices=list(SUITES), help="the suite to sweep")
-    p.add_argument("--campaign", help="run a campaign instead: NAME of sweeps/campaigns/NAME.toml "
-                                      "(paper, cpu) or a .toml path; --resume continues it")
-    p.add_argument("--only", help="with --campaign: run only these of its sweeps "
-                                  "(comma-separated names, run in the file's order); the rest "
-                                  "are left for a later --resume")
-    p.add_argument("--dry-run", action="store_true",
-                   help="print the trials, their count and an estimated wall time; run nothing")
-    p.add_argument("--tasks", help="comma-separated tasks (default: all; quick: a few)")
-    p.add_argument("--algos", help="comma-separated of preforl,bc,cpl (default: preforl,bc; "
-                                   "preforl for ablations)")
-    p.add_argument("--ablation", default="none", choices=ABLATIONS,
-                   help="the paper's grid to sweep (none = the suite's main table)")
-    p.add_argument("--seeds", type=int, help="seeds per setting (default: paper 5, quick 2)")
-    p.add_argument("--profile", default="paper", choices=PROFILES)
-    p.add_argument("--set", action="extend", nargs="+", default=[], metavar="NAME=VALUE",
-                   help="fix hyperparameters for every trial: NAME=VALUE ... (repeatable)")
-    p.add_argument("--grid", action="extend", nargs="+", default=[], metavar="NAME=V1,V2",
-                   help="sweep hyperparameters: NAME=V1,V2 ... (repeatable), crossed with the rest")
-    p.add_argument("--eval-episodes", type=at_least(1), help="evaluation episodes per evaluation")
-    p.add_argument("--num-cpus", type=at_least(1), help="CPUs of the local Ray (default: all)")
-    p.add_argument("--cpus-per-trial", type=at_least(1), default=1,
-                   help="CPUs of a trial's training")
-    p.add_argument("--eval-workers", type=at_least(0), default=0,
-                   help="Ray tasks (1 CPU each) that evaluate beside the trial's own process "
-                        "(default 0: the trial plays every episode, the policy on its GPU if it "
-                        "has one; the fastest layout when trials outnumber CPUs)")
-    p.add_argument("--gpus-per-trial", type=_gpus, default=0.0, help="GPUs per trial (0.5 ok)")
-    p.add_argument("--max-failures", type=at_least(0), default=2,
-                   help="retries of a failing trial")
-    p.add_argument("--address", help="Ray cluster: auto or HOST:PORT (default: RAY_ADDRESS, "
-                                     "else a local Ray)")
-    p.add_argument("--tracking-uri", help=f"MLflow URI (default: {DEFAULT_TRACKING_URI})")
-    p.add_argument("--experiment", help="sweep and MLflow experiment name "
-                                        "(default: SUITE-ABLATION-PROFILE)")
-    p.add_argument("--storage", help="Ray Tune storage (default: runs/ray)")
-    p.add_argument("--report-dir", help="where the sweep's report goes (default: "
-                                        "STORAGE/../reports/EXPERIMENT)")
-    p.add_argument("--resume", action="store_true", help="continue an interrupted sweep")
-    add_search_arguments(p)  # --search, --space, --num-samples, ...: sweeps/search.py
-    p.add_argument("--tensorboard", action="store_true",
-                   help="also write TensorBoard event files in each trial's folder")
-    return p
 
 
 if __name__ == "__main__":
