@@ -45,6 +45,8 @@ from preforl.catalog import get_spec
 from preforl.errors import ConfigError, PreforlError
 
 if TYPE_CHECKING:
+    from mlflow import MlflowClient
+
     from sweeps.space import TrialSpec
 
 __all__ = ["CAMPAIGNS_DIR", "Campaign", "CampaignArchive", "CampaignState", "CampaignSweep",
@@ -300,18 +302,14 @@ class CampaignArchive:
                           file=sys.stderr, flush=True)
         return self.finished(campaign, state)
 
-    def trials_left(self, experiment: str, trials: list[TrialSpec], tracking_uri: str
-                    ) -> list[TrialSpec]:
-        """The trials of a sweep whose runs neither the store (if there is one) nor the
-        sweep's archive holds FINISHED: those a resume still has to run. Reads only."""
+    def trials_left(self, experiment: str, trials: list[TrialSpec],
+                    client: MlflowClient | None) -> list[TrialSpec]:
+        """The trials of a sweep whose runs neither the store (``client``; None: no store to
+        read) nor the sweep's archive holds FINISHED: those a resume still has to run. Reads
+        only."""
         from tracking.archive import archive_path, archived_finished_trials, finished_trials
-        from tracking.mlflow_logger import TrackingError, make_client
 
-        done: set[str] = set()
-        try:
-            done = finished_trials(make_client(tracking_uri, must_exist=True), experiment)
-        except TrackingError:  # no store yet (a new machine): the archive alone
-            pass
+        done = finished_trials(client, experiment) if client is not None else set()
         path = archive_path(self.folder, experiment)
         if path.is_file():
             done |= archived_finished_trials(path)

@@ -50,9 +50,12 @@ from sweeps.space import (  # noqa: E402
     expand_trials,
     parse_grids,
 )
+from tracking.mlflow_logger import TrackingError, make_client  # noqa: E402
 from tracking.ui import ui_lines  # noqa: E402
 
 if TYPE_CHECKING:
+    from mlflow import MlflowClient
+
     from sweeps.campaign import CampaignArchive
 
 __all__ = ["SweepPlan", "main", "parser", "plan_sweep", "run_campaign",
@@ -192,7 +195,7 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
             continue
         sweep_args.resume = (storage / sweep.experiment).exists()
         if not sweep_args.resume and plan.search is None:  # a sweep restored from its archive
-            left = archive.trials_left(plan.experiment, plan.trials, tracking_uri)
+            left = archive.trials_left(plan.experiment, plan.trials, make_client(tracking_uri))
             if len(left) < len(plan.trials):
                 print(f"{heading}: {len(plan.trials) - len(left)} of its {len(plan.trials)} "
                       f"trials finished before (their runs are in the store), {len(left)} to "
@@ -230,12 +233,20 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
 def _left_to_run(plans: list[SweepPlan], finished: list[str], archive: CampaignArchive,
                  tracking_uri: str) -> list[SweepPlan]:
     """``--resume --dry-run`` of a campaign: of each sweep not finished, the trials a resume
-    would still run (``CampaignArchive.trials_left``); nothing is restored or written."""
+    would still run (``CampaignArchive.trials_left``); nothing is restored or written. A
+    store it cannot read (none yet on a new machine, a server that is down) is said, and the
+    archive alone is counted."""
+    try:
+        client: MlflowClient | None = make_client(tracking_uri, must_exist=True)
+    except TrackingError as error:
+        print(f"note: {error}; the finished trials are counted from the archive in "
+              f"{archive.folder} alone", flush=True)
+        client = None
     left = []
     for plan in plans:
         if plan.experiment not in finished:
             trials = (plan.trials if plan.search is not None else
-                      archive.trials_left(plan.experiment, plan.trials, tracking_uri))
+                      archive.trials_left(plan.experiment, plan.trials, client))
             left.append(replace(plan, trials=trials))
     return left
 

@@ -122,7 +122,8 @@ def test_dry_run_prints_trials_and_an_estimate_and_starts_nothing(tmp_path, caps
 
 def test_a_resumes_dry_run_counts_only_what_is_left(tmp_path, capsys, monkeypatch):
     """--resume --dry-run: a finished sweep (Ray's campaign state) and the finished trials of
-    another (its archive, caught while it ran; no store on this machine) are left out."""
+    another (its archive, caught while it ran; no store on this machine, or a server that is
+    down) are left out, and the dry run says it counted from the archive alone."""
     from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID
 
     from sweeps.campaign import CampaignState
@@ -150,7 +151,15 @@ def test_a_resumes_dry_run_counts_only_what_is_left(tmp_path, capsys, monkeypatc
     assert "tiny-first" not in out and "sweep tiny-second: 1 trials" in out
     assert "metaworld-button-press-preforl-sigma=0.05-seed0" in out and done not in out
     assert "tiny: 1 trials" in out
+    # the store it could not read is said, once, with where it counted instead
+    assert out.count("note: no MLflow store at") == 1
+    assert f"counted from the archive in {runs} alone" in out
     assert not (tmp_path / "absent.db").exists()  # a dry run creates no store
+    down = [*argv[:-1], "http://127.0.0.1:9", "--resume"]  # nothing listens on port 9
+    assert main(down) == 0
+    out = capsys.readouterr().out
+    assert "note: cannot reach the MLflow tracking server at http://127.0.0.1:9" in out
+    assert "tiny: 1 trials" in out
     assert main(argv) == 0 and "tiny: 3 trials" in capsys.readouterr().out  # without --resume
 
 
