@@ -48,7 +48,8 @@ ANTMAZE_TASKS: tuple[str, ...] = ("umaze-diverse", "large-play", "large-diverse"
 class SuiteSpec:
     name: str
     tasks: tuple[str, ...]
-    headline: str  # what eval/score means for this suite
+    headline: str  # what eval/score means for this suite (the report says it)
+    score_label: str  # eval/score as a figure's axis names it
     profiles: Mapping[str, Mapping[str, Any]]  # profile name -> hyperparameters
     # the profiles of the suite's image setting (obs=image), if it has one
     image_profiles: Mapping[str, Mapping[str, Any]] | None = None
@@ -58,7 +59,6 @@ class SuiteSpec:
     # a process's first evaluation (benchmarks/evaluate.py; docs/benchmarks.md has the
     # measured choice).
     eval_envs: int = 10
-    generated: bool = False  # its datasets are generated here (``collect``), not downloaded
 
     def profile_values(self, profile: str, obs: str = "state") -> Mapping[str, Any]:
         """The hyperparameters ``profile`` gives a run with ``obs`` observations (the image
@@ -144,37 +144,42 @@ _ANTMAZE_QUICK = {**_SPARSE_MUJOCO_QUICK}
 SUITES: dict[str, SuiteSpec] = {spec.name: spec for spec in (
     SuiteSpec(
         name="metaworld", tasks=METAWORLD_TASKS, headline="success % (success at any step)",
+        score_label="success rate (%)",
         profiles={"paper": _METAWORLD_PAPER, "quick": _METAWORLD_QUICK},
         image_profiles={"paper": _METAWORLD_IMAGE_PAPER, "quick": _METAWORLD_IMAGE_QUICK},
-        stop_on_success=True, generated=True,
+        stop_on_success=True,
     ),
     # A reading of the gap to the paper, not one of its benchmarks: the same tasks and profiles,
     # with demonstrations that run the scripted policy for the whole episode (500 steps)
     # instead of stopping 25 steps after the first success.
     SuiteSpec(
         name="metaworld-full-demos", tasks=METAWORLD_TASKS,
-        headline="success % (success at any step)",
+        headline="success % (success at any step)", score_label="success rate (%)",
         profiles={"paper": _METAWORLD_PAPER, "quick": _METAWORLD_QUICK},
-        stop_on_success=True, generated=True,
+        stop_on_success=True,
     ),
     SuiteSpec(
         name="maze2d", tasks=MAZE2D_TASKS,
         headline="mean goals reached per episode (continuing, goal resampled on contact, "
                  "fixed start)",
-        profiles={"paper": _MAZE2D_PAPER, "quick": _MAZE2D_QUICK}, eval_envs=25, generated=True,
+        score_label="goals per episode",
+        profiles={"paper": _MAZE2D_PAPER, "quick": _MAZE2D_QUICK}, eval_envs=25,
     ),
     SuiteSpec(
         name="adroit", tasks=ADROIT_TASKS,
         headline="D4RL normalized score, 100*(mean return - ref_min)/(ref_max - ref_min)",
+        score_label="normalized score",
         profiles={"paper": _ADROIT_PAPER, "quick": _ADROIT_QUICK},
     ),
     SuiteSpec(
         name="sparse-mujoco", tasks=MUJOCO_TASKS,
         headline="success % (episode return above the dataset's 75th-percentile return)",
+        score_label="success rate (%)",
         profiles={"paper": _SPARSE_MUJOCO_PAPER, "quick": _SPARSE_MUJOCO_QUICK}, eval_envs=50,
     ),
     SuiteSpec(
         name="antmaze", tasks=ANTMAZE_TASKS, headline="success % (goal reached at any step)",
+        score_label="success rate (%)",
         profiles={"paper": _ANTMAZE_PAPER, "quick": _ANTMAZE_QUICK}, stop_on_success=True,
         eval_envs=50,
     ),

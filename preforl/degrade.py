@@ -125,7 +125,6 @@ class StateDegrader:
 
         self.obs_dim = states.shape[1]
         self.act_dim = actions.shape[1]
-        self.pool_size = n
         self.n_neighbors = n_neighbors
         self.margin = float(margin)
         self._actions = actions

@@ -99,6 +99,10 @@ def test_cells_bold_seed_counts_and_missing(store, tmp_path):
             "100.1 ± 2.2 | 37.5 | 81.5 ± 17.5 | 81.8 ± 14.9 | 72.1 | 103.5 ± 14.1 |") in markdown
     assert "| Task | PREFORL (ours) | PREFORL (paper) | BC (ours) | BC (paper) | CPL (ours) |" in markdown
     assert "left out: 1 failed, 1 running" in markdown
+    # what a score is, for each suite the report shows
+    assert ("Scores are each run's last `eval/score`; adroit: D4RL normalized score, "
+            "100*(mean return - ref_min)/(ref_max - ref_min); metaworld: success % (success at "
+            "any step).") in markdown
     assert "Tables with no runs yet: 2, 3, 4, 5, 7, 8, 9." in markdown
 
 
@@ -222,9 +226,9 @@ def test_html_is_one_file_with_inline_images(store, tmp_path):
 
 def test_html_shows_the_markdowns_inline_code_as_code(store, tmp_path):
     report = build_report(store.uri, [store.experiment], tmp_path / "out", log_to_mlflow=False)
-    assert "each run's last `eval/score`." in report.markdown.read_text()
+    assert "each run's last `eval/score`; adroit" in report.markdown.read_text()
     page = report.html.read_text()
-    assert "each run&#x27;s last <code>eval/score</code>." in page
+    assert "each run&#x27;s last <code>eval/score</code>; adroit" in page
     text = re.sub(r"<style>.*?</style>|<img[^>]*>", "", page, flags=re.S)
     assert "`" not in text  # no markdown backticks left in the page
     # escaped inside and outside the code span; an unpaired backtick stays text

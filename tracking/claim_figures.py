@@ -10,13 +10,13 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
+from preforl.catalog import get_spec
 from tracking.claims import Contrast
 from tracking.profiles import iqm_curve, performance_profile
 from tracking.results import RunResult
 
 __all__ = ["claim_figures"]
 
-_SCORE_LABEL = {"adroit": "normalized score", "maze2d": "goals per episode"}
 _PROFILE_POINTS = 101
 
 
@@ -76,7 +76,7 @@ def _draw(sides: dict[str, dict[str, list[RunResult]]], suite: str, caption: str
         curve_ax.plot(steps, point, color=line.get_color(), marker="o", markersize=3, label=name)
         curve_ax.fill_between(steps, c_low, c_high, color=line.get_color(), alpha=0.2,
                               linewidth=0)
-    score = _SCORE_LABEL.get(suite, "success rate (%)")
+    score = get_spec(suite).score_label
     profile_ax.set(xlabel=f"final {score} τ", ylabel="fraction of runs with score > τ",
                    ylim=(-0.02, 1.02))
     profile_ax.set_title("performance profile (95% bootstrap bands)", fontsize=9)

@@ -20,7 +20,6 @@ __all__ = ["panel_grid", "save_figure", "sigma_effect", "training_curves"]
 
 _COLOURS = {"preforl": "tab:blue", "bc": "tab:orange", "cpl": "tab:green"}
 _ORDER = {algo: i for i, algo in enumerate(_COLOURS)}
-_SCORE_LABEL = {"adroit": "normalized score", "maze2d": "goals per episode"}
 
 
 def training_curves(results: list[RunResult], suite: str, path: Path) -> Path | None:
@@ -47,7 +46,7 @@ def training_curves(results: list[RunResult], suite: str, path: Path) -> Path | 
                             linewidth=0)
         ax.set_title(task, fontsize=9)
         ax.set_xlabel("gradient steps", fontsize=8)
-        ax.set_ylabel(_SCORE_LABEL.get(suite, "success rate (%)"), fontsize=8)
+        ax.set_ylabel(get_spec(suite).score_label, fontsize=8)
         ax.tick_params(labelsize=7)
         ax.legend(fontsize=7)
     fig.suptitle(f"Figure 3: training curves, {suite} (mean ± std over seeds)", fontsize=10)
@@ -75,7 +74,7 @@ def sigma_effect(results: list[RunResult], path: Path) -> Path | None:
                         capsize=3, label=task)
         ax.set_xticks(range(len(sigmas)), [f"{100 * s:g}%" for s in sigmas])
         ax.set_xlabel("σ (% of the action range)", fontsize=8)
-        ax.set_ylabel(_SCORE_LABEL.get(suite, "success rate (%)"), fontsize=8)
+        ax.set_ylabel(get_spec(suite).score_label, fontsize=8)
         ax.set_title(suite, fontsize=9)
         ax.legend(fontsize=7)
     fig.suptitle("Figure 4: effect of the noise level σ (mean ± std over seeds)", fontsize=10)

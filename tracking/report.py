@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
+from preforl.catalog import get_spec
 from preforl.errors import PreforlError
 from tracking import schema
 from tracking.claim_figures import claim_figures
@@ -113,7 +114,9 @@ def _summary(report: Report, tracking_uri: str) -> list[str]:
     missing = [str(n) for n in dict.fromkeys(s.number for s in TABLES) if n not in shown]
     lines = [f"Built {datetime.now(UTC):%Y-%m-%d %H:%M} UTC from {tracking_uri}: "
              f"{len(runs.results)} finished trial runs" + (f" (left out: {skipped})" if skipped else "")
-             + ". Scores are each run's last `eval/score`."]
+             + ". Scores are each run's last `eval/score`"
+             + "".join(f"; {suite}: {get_spec(suite).headline}"
+                       for suite in sorted({r.suite for r in runs.results})) + "."]
     if missing:
         lines.append(f"Tables with no runs yet: {', '.join(missing)}.")
     lines.append("The paper gives no numbers for Table 7 (its text has only the caption) nor for "
