@@ -28,7 +28,7 @@ import os
 import platform
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
 
@@ -178,10 +178,15 @@ class Estimate:
     start_s: float
     sources: dict[str, int]  # trials per calibration source (Calibration.source)
     max_load: float = 0.0  # the busiest probe's load average
+    sweep_trial_s: dict[str, float] = field(default_factory=dict)  # experiment -> its trials' s
 
     @property
     def wall_s(self) -> float:
         return (self.train_s + self.eval_s + self.start_s) / self.parallel
+
+    def sweep_wall(self, experiment: str) -> str:
+        """One sweep's share of the wall time (its trials, as many at a time as for all)."""
+        return _hours(self.sweep_trial_s.get(experiment, 0.0) / self.parallel)
 
     def summary(self) -> str:
         counts = {name: self.sources.get(name, 0)
@@ -217,11 +222,15 @@ def estimate_plans(plans: Sequence[SweepPlan], *, cpus_per_trial: int, eval_work
             estimate.max_load = max(estimate.max_load, calibration.load)
             interval = max(1, config.eval_every or config.steps)
             evaluations = math.ceil(config.steps / interval) if config.eval_episodes else 0
+            train_s = config.steps * calibration.step_seconds
+            eval_s = (evaluations * config.eval_episodes * calibration.episode_seconds
+                      / (1 + eval_workers))
             estimate.trials += 1
-            estimate.train_s += config.steps * calibration.step_seconds
-            estimate.eval_s += (evaluations * config.eval_episodes * calibration.episode_seconds
-                                / (1 + eval_workers))
+            estimate.train_s += train_s
+            estimate.eval_s += eval_s
             estimate.start_s += TRIAL_START_S
+            estimate.sweep_trial_s[plan.experiment] = (
+                estimate.sweep_trial_s.get(plan.experiment, 0.0) + train_s + eval_s + TRIAL_START_S)
     return estimate
 
 
@@ -275,4 +284,6 @@ def _locked_cache() -> Iterator[dict[str, Any]]:
 
 
 def _hours(seconds: float) -> str:
+    if seconds < 60:
+        return f"{seconds:.0f} s"
     return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"

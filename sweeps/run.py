@@ -257,12 +257,13 @@ def _dry_run(args: argparse.Namespace, plans: list[SweepPlan], campaign: str | N
     Ray and no trial."""
     from sweeps.estimate import estimate_plans
 
-    for plan in plans:
-        print(f"sweep {plan.experiment}: {len(plan.trials)} trials")
-        for trial in plan.trials:
-            print(f"  {trial.key}")
     estimate = estimate_plans(plans, cpus_per_trial=args.cpus_per_trial,
                               eval_workers=args.eval_workers, num_cpus=args.num_cpus)
+    for plan in plans:
+        print(f"sweep {plan.experiment}: {len(plan.trials)} trials, about "
+              f"{estimate.sweep_wall(plan.experiment)}")
+        for trial in plan.trials:
+            print(f"  {trial.key}")
     total = sum(len(plan.trials) for plan in plans)
     print(f"{campaign or 'sweep'}: {total} trials")
     print(estimate.summary())

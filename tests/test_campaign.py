@@ -107,7 +107,8 @@ def test_dry_run_prints_trials_and_an_estimate_and_starts_nothing(tmp_path, caps
     argv = ["--campaign", str(path), "--dry-run", "--storage", str(tmp_path / "ray")]
     assert main(argv) == 0
     out = capsys.readouterr().out
-    assert "sweep tiny-first: 1 trials" in out and "sweep tiny-second: 2 trials" in out
+    assert "sweep tiny-first: 1 trials, about " in out
+    assert "sweep tiny-second: 2 trials, about " in out  # each sweep's share of the estimate
     assert "metaworld-button-press-preforl-sigma=0.05-seed0" in out
     assert "tiny: 3 trials" in out and "estimated wall time on this machine" in out
     # the two sigma trials share a kind (sizes, threads): the second reads the first's probe
@@ -195,6 +196,7 @@ def test_the_estimate_uses_what_finished_trials_of_a_kind_took(tmp_path, monkeyp
     # 300 steps x 0.02 s, 3 evaluations x 4 episodes x 0.3125 s, one start-up; 1 trial at a time
     assert estimate.wall_s == pytest.approx((6.0 + 3.75 + TRIAL_START_S) / 2)
     assert estimate.parallel == 2
+    assert estimate.sweep_wall(plan.experiment) == "10 s"  # the one sweep's share: all of it
     summary = estimate.summary()
     assert ("1 from finished trials of their kind, 0 of kin kinds, 0 from cached probes, "
             "0 probed now") in summary
