@@ -183,6 +183,7 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
                            f"{archive.folder}); pass --resume to continue it")
     tracking_uri = checked_tracking_uri(args)
     finished = archive.sync(campaign, state, tracking_uri)
+    store = make_client(tracking_uri)  # read for the trials of sweeps restored from archives
     start_ray(address, args.num_cpus)
     status, ran = 0, []
     for number, (sweep, sweep_args, plan) in enumerate(runs, 1):
@@ -195,7 +196,7 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
             continue
         sweep_args.resume = (storage / sweep.experiment).exists()
         if not sweep_args.resume and plan.search is None:  # a sweep restored from its archive
-            left = archive.trials_left(plan.experiment, plan.trials, make_client(tracking_uri))
+            left = archive.trials_left(plan.experiment, plan.trials, store)
             if len(left) < len(plan.trials):
                 print(f"{heading}: {len(plan.trials) - len(left)} of its {len(plan.trials)} "
                       f"trials finished before (their runs are in the store), {len(left)} to "
