@@ -96,3 +96,48 @@ def test_cpl_negatives_use_their_own_mask():
 def test_shape_mismatch_is_an_error():
     with pytest.raises(ValueError, match="logp_neg"):
         preforl_loss(torch.zeros(2, 5), torch.zeros(3, 5), alpha=1, gamma=1, lam=1)
+
+
+@pytest.mark.parametrize("form", ["fixed_var", "gaussian"])
+def test_lambda_one_leaves_the_policy_mean_unanchored_on_degraded_copies(form):
+    """PREFORL's negatives keep the positive's states (↓a and ↓s, eq. 5). Then at λ = 1 the pair
+    logit S⁺ - S⁻ is affine in the policy mean μ (its Hessian is 0, its gradient the constant
+    α (a⁺ - a⁻) / v, v the variance scale): nothing pulls μ toward the demonstrated actions.
+    At λ < 1 it is strictly concave, Hessian -α (1 - λ) / v, with its maximum at
+    (a⁺ - λ a⁻) / (1 - λ): the (1 - λ) S⁺ part is BC. Hand-derived for a shared std
+    (fixed_var: log π = -‖μ - a‖², v = 1/2)."""
+    from preforl.policy import log_prob
+
+    generator = torch.Generator().manual_seed(0)
+    k, act_dim, alpha = 5, 3, 0.1
+    # float32 values, since log_prob reads the actions in fp32
+    a_pos = (torch.rand(k, act_dim, generator=generator) * 2 - 1).double()
+    a_neg = (torch.rand(k, act_dim, generator=generator) * 2 - 1).double()
+    log_std = None if form == "fixed_var" else torch.randn(k, act_dim, generator=generator).double()
+    variance = torch.full((k, act_dim), 0.5, dtype=torch.float64) if log_std is None \
+        else torch.exp(2 * log_std)
+
+    def logit(mean, lam):
+        logp_pos = log_prob(mean, log_std, a_pos).unsqueeze(0)
+        logp_neg = log_prob(mean, log_std, a_neg).unsqueeze(0)
+        return pair_logits(logp_pos, logp_neg, alpha=alpha, gamma=1.0, lam=lam)[2].sum()
+
+    def gradient(mean, lam):
+        mean = mean.clone().requires_grad_(True)
+        return torch.autograd.grad(logit(mean, lam), mean)[0]
+
+    means = [torch.zeros(k, act_dim, dtype=torch.float64),
+             torch.randn(k, act_dim, generator=generator).double()]
+    hessian = torch.autograd.functional.hessian(lambda m: logit(m, 1.0), means[1])
+    assert torch.count_nonzero(hessian.abs() > 1e-12) == 0
+    for mean in means:
+        torch.testing.assert_close(gradient(mean, 1.0), alpha * (a_pos - a_neg) / variance)
+        expected = alpha * (((a_neg - mean) ** 2 - (a_pos - mean) ** 2) / (2 * variance)).sum()
+        torch.testing.assert_close(logit(mean, 1.0), expected)  # the normaliser cancels
+
+    lam = 0.5
+    hessian = torch.autograd.functional.hessian(lambda m: logit(m, lam), means[1])
+    torch.testing.assert_close(hessian.reshape(k * act_dim, k * act_dim),
+                               torch.diag((-alpha * (1 - lam) / variance).flatten()))
+    maximiser = (a_pos - lam * a_neg) / (1 - lam)
+    torch.testing.assert_close(gradient(maximiser, lam), torch.zeros_like(maximiser))
