@@ -121,8 +121,9 @@ class PackedFp32Layer:
         self.weight, self.bias, self.batch_size, self.relu = weight, bias, batch_size, relu
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        x = torch.ops.mkl._mkl_linear(x, self.packed, self.weight, self.bias, self.batch_size)
-        return x.relu_() if self.relu else x
+        out = cast(torch.Tensor, torch.ops.mkl._mkl_linear(
+            x, self.packed, self.weight, self.bias, self.batch_size))
+        return out.relu_() if self.relu else out
 
 
 class RowMajorLayer:

@@ -142,4 +142,5 @@ class WaypointController:
         obs = np.asarray(observation, dtype=np.float64)
         position, velocity = obs[:2], obs[2:4]
         command = self.kp * (self.target(position, np.asarray(goal)) - position) + self.kd * velocity
-        return np.clip(command, -1.0, 1.0)
+        clipped: np.ndarray = np.clip(command, -1.0, 1.0)
+        return clipped
