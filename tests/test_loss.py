@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from preforl.loss import pair_logits, preforl_loss
+from preforl.policy import log_prob
 
 
 def reference_loss(logp_pos, logp_neg, alpha, gamma, lam, mask):
@@ -106,8 +107,6 @@ def test_lambda_one_leaves_the_policy_mean_unanchored_on_degraded_copies(form):
     At λ < 1 it is strictly concave, Hessian -α (1 - λ) / v, with its maximum at
     (a⁺ - λ a⁻) / (1 - λ): the (1 - λ) S⁺ part is BC. Hand-derived for a shared std
     (fixed_var: log π = -‖μ - a‖², v = 1/2)."""
-    from preforl.policy import log_prob
-
     generator = torch.Generator().manual_seed(0)
     k, act_dim, alpha = 5, 3, 0.1
     # float32 values, since log_prob reads the actions in fp32
