@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from preforl.degrade import degrade_actions
 from preforl.loss import pair_logits, preforl_loss
 from preforl.policy import log_prob
 
@@ -140,3 +141,63 @@ def test_lambda_one_leaves_the_policy_mean_unanchored_on_degraded_copies(form):
                                torch.diag((-alpha * (1 - lam) / variance).flatten()))
     maximiser = (a_pos - lam * a_neg) / (1 - lam)
     torch.testing.assert_close(gradient(maximiser, lam), torch.zeros_like(maximiser))
+
+
+def test_noised_copies_make_the_expected_gradient_a_reweighted_bc_gradient():
+    """↓a alone (a⁻ = a⁺ + ε, ε ~ N(0, s² I), the positive's states; γ = 1, fixed_var): since a
+    pair's weight depends on ε only through ‖a⁺ + ε - μ‖², the expected gradient of its loss in μ
+    is -c (a⁺ - μ) with one c > 0 per segment, BC's own direction; Stein's lemma gives it as
+    -2α [(1 - λ) E f (a⁺ - μ) + 2λ²α s² E f (1 - f) (a⁺ + ε - μ)], f = σ(λS⁻ - S⁺), so at λ = 1
+    the pull is of order α²s². Monte Carlo over the product's ↓a operator, with mirrored noise
+    (ε, -ε) to cancel the first-order noise; actions at a bound (the operator clips) break it."""
+    k, act_dim, alpha, sigma, samples = 4, 2, 0.1, 0.1, 100_000
+    noise_std = sigma * 2  # the action range is [-1, 1]
+    low = torch.full((act_dim,), -1.0, dtype=torch.float64)
+    high = torch.full((act_dim,), 1.0, dtype=torch.float64)
+    generator = torch.Generator().manual_seed(0)
+    a_pos = (torch.rand(k, act_dim, generator=generator).double() - 0.5) * 0.6
+    mean = a_pos + 0.3 * torch.randn(k, act_dim, generator=generator).double()
+
+    def copies(a_pos, mirrored):
+        a_neg = degrade_actions(a_pos.expand(samples, k, act_dim), low, high, sigma,
+                                torch.Generator().manual_seed(1))
+        return torch.cat([a_neg, 2 * a_pos - a_neg]) if mirrored else a_neg
+
+    def expected_gradient(a_pos, a_neg, lam):
+        at = mean.clone().requires_grad_(True)
+        shape = a_neg.shape
+        loss = preforl_loss(log_prob(at.expand(shape), None, a_pos.expand(shape)),
+                            log_prob(at.expand(shape), None, a_neg), alpha=alpha, gamma=1.0,
+                            lam=lam)
+        return torch.autograd.grad(loss, at)[0]
+
+    def stein(a_neg, lam):
+        residual, eps = a_pos - mean, a_neg - a_pos
+        s_pos = -alpha * (residual ** 2).sum()
+        s_neg = -alpha * ((residual + eps) ** 2).sum((-2, -1))
+        f = torch.sigmoid(lam * s_neg - s_pos)[:, None, None]
+        return -2 * alpha * ((1 - lam) * f.mean() * residual
+                             + 2 * lam ** 2 * alpha * noise_std ** 2
+                             * (f * (1 - f) * (residual + eps)).mean(0))
+
+    def along_bc(gradient, a_pos):
+        """(c, the share of the gradient not along a⁺ - μ)."""
+        residual = a_pos - mean
+        c = -float((gradient * residual).sum() / (residual * residual).sum())
+        return c, float((gradient + c * residual).norm() / gradient.norm())
+
+    a_neg = copies(a_pos, mirrored=True)
+    pull = {}
+    for lam in (0.25, 0.5, 1.0):
+        gradient = expected_gradient(a_pos, a_neg, lam)
+        assert (gradient - stein(a_neg, lam)).norm() < 0.02 * gradient.norm()
+        pull[lam], off_axis = along_bc(gradient, a_pos)
+        assert pull[lam] > 0 and off_axis < 0.02, (lam, pull[lam], off_axis)
+    # f (1 - f) <= 1/4: at λ = 1 the pull is about α² s², a fiftieth of λ = 0.5's here
+    assert pull[1.0] < 2 * alpha ** 2 * noise_std ** 2 and pull[1.0] < 0.02 * pull[0.5]
+
+    a_at_bound = a_pos.clone()
+    a_at_bound[:, 0] = 1.0
+    _, off_axis = along_bc(expected_gradient(a_at_bound, copies(a_at_bound, mirrored=False), 1.0),
+                           a_at_bound)
+    assert off_axis > 0.1
