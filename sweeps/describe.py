@@ -8,6 +8,7 @@ import argparse
 import math
 import sys
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -20,12 +21,23 @@ if TYPE_CHECKING:
     from sweeps.mlflow_callback import MlflowSweepCallback
     from sweeps.run import SweepPlan
 
-__all__ = ["TABLE_METRICS", "format_table", "rebuild_command", "sweep_callback",
-           "sweep_description", "table_parameters", "write_report"]
+__all__ = ["TABLE_METRICS", "CampaignContext", "format_table", "rebuild_command",
+           "sweep_callback", "sweep_description", "table_parameters", "write_report"]
+
+
+@dataclass(frozen=True)
+class CampaignContext:
+    """The campaign a sweep runs in: its name, its experiments, its report folder, and the
+    campaign file's note on why this sweep is there."""
+
+    name: str
+    experiments: list[str]
+    report_dir: Path
+    note: str = ""
 
 
 def sweep_callback(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: Path,
-                   tracking_uri: str, campaign: tuple[str, list[str], Path] | None = None
+                   tracking_uri: str, campaign: CampaignContext | None = None
                    ) -> MlflowSweepCallback:
     """The callback that logs the sweep to MLflow: its parent run (the sweep's settings as
     params, ``sweep_description`` as its description) and one child run per trial."""
@@ -38,11 +50,11 @@ def sweep_callback(args: argparse.Namespace, plan: SweepPlan, storage: Path, rep
         "trials": len(trials), "algos": ",".join(sorted({t.algo for t in trials})),
         "tasks": ",".join(sorted({t.task for t in trials})), "storage": str(storage)},
         description=sweep_description(plan, args, report_dir, tracking_uri, campaign),
-        archive=archive_folder(campaign[2]) if campaign is not None else None)
+        archive=archive_folder(campaign.report_dir) if campaign is not None else None)
 
 
 def sweep_description(plan: SweepPlan, args: argparse.Namespace, report_dir: Path,
-                      tracking_uri: str, campaign: tuple[str, list[str], Path] | None = None
+                      tracking_uri: str, campaign: CampaignContext | None = None
                       ) -> str:
     """The sweep's parent run's description (markdown, shown on its page in the MLflow UI):
     what the sweep is, where its trials and its report are, and how to rebuild the report."""
@@ -64,10 +76,11 @@ def sweep_description(plan: SweepPlan, args: argparse.Namespace, report_dir: Pat
         f"    {rebuild_command(tracking_uri, [plan.experiment], report_dir)}",
     ]
     if campaign is not None:
-        name, experiments, campaign_dir = campaign
-        lines += ["", f"Part of campaign `{name}`, whose report over all its sweeps is "
-                      f"`{campaign_dir / 'report.html'}`; rebuild it with", "",
-                  f"    {rebuild_command(tracking_uri, experiments, campaign_dir)}"]
+        lines += ["", f"Part of campaign `{campaign.name}`, whose report over all its sweeps is "
+                      f"`{campaign.report_dir / 'report.html'}`; rebuild it with", "",
+                  f"    {rebuild_command(tracking_uri, campaign.experiments, campaign.report_dir)}"]
+        if campaign.note:
+            lines += ["", f"Why this sweep (the campaign file's note): {campaign.note}"]
     return "\n".join(lines)
 
 

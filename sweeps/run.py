@@ -24,6 +24,7 @@ from preforl.suites import Suite, get_suite  # noqa: E402
 from sweeps.cli import campaign_parser, parser  # noqa: E402
 from sweeps.describe import (  # noqa: E402
     TABLE_METRICS,
+    CampaignContext,
     format_table,
     sweep_callback,
     table_parameters,
@@ -207,11 +208,12 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
                 finished.append(sweep.experiment)
                 archive.save(sweep, tracking_uri)
                 continue
-        print(f"{heading} ({len(plan.trials)} trials{', resumed' if sweep_args.resume else ''})",
-              flush=True)
+        print(f"{heading} ({len(plan.trials)} trials{', resumed' if sweep_args.resume else ''})"
+              + (f"\n  why: {sweep.note}" if sweep.note else ""), flush=True)
         sweep_reports = writable_folder(reports / sweep.experiment, "--report-dir")
         code = _tune(sweep_args, plan, storage, sweep_reports, tracking_uri, trainable,
-                     campaign=(campaign.name, campaign.experiments, report_dir))
+                     campaign=CampaignContext(campaign.name, campaign.experiments, report_dir,
+                                              sweep.note))
         if code == INTERRUPTED:  # Ctrl-C stops the campaign, not just its sweep
             print(f"{heading}: stopped; continue the campaign with --resume", flush=True)
             return code
@@ -273,9 +275,9 @@ def _dry_run(args: argparse.Namespace, plans: list[SweepPlan], campaign: str | N
 
 def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: Path,
           tracking_uri: str, trainable: Any,
-          campaign: tuple[str, list[str], Path] | None = None) -> int:
+          campaign: CampaignContext | None = None) -> int:
     """Runs the sweep's trials on Tune, then prints its table, where its runs are and its
-    report. ``campaign``: the campaign it belongs to (name, experiments, report folder)."""
+    report. ``campaign``: the campaign it belongs to."""
     if plan.search is not None:  # --search random|optuna: sweeps/search_tune.py
         from sweeps.search_tune import tune_search
 

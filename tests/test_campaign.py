@@ -50,6 +50,7 @@ suite = "metaworld"
 tasks = ["button-press"]
 algos = ["preforl"]
 grid = {{ sigma = [0.01, 0.05] }}
+note = "two noise levels"
 {TINY_SET}
 """
 
@@ -314,7 +315,7 @@ def test_a_killed_campaign_resumes_here_and_on_a_new_machine(tmp_path):
                              text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "sweep 1/2 first: finished before, skipped" in resumed.stdout
-    assert "sweep 2/2 second (2 trials, resumed)" in resumed.stdout
+    assert "sweep 2/2 second (2 trials, resumed)\n  why: two noise levels" in resumed.stdout
     names = {e: sorted(r.info.run_name for r in _trial_runs(uri, e) if r.info.status ==
                        "FINISHED") for e in ("tiny-first", "tiny-second")}
     assert names == {"tiny-first": ["metaworld-button-press-bc-seed0"],

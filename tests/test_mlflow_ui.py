@@ -11,7 +11,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from sweeps.describe import sweep_callback
+from sweeps.describe import CampaignContext, sweep_callback, sweep_description
 from sweeps.run import parser, plan_sweep
 from tests.servers import mlflow_server  # noqa: F401
 from tracking import schema
@@ -79,6 +79,24 @@ def test_closing_lines_give_the_link_to_the_runs_table(tmp_path):
                                                                          key=lambda t: t.key)]
     for run in kids:  # what the README's filters use
         assert {"suite", "task", "algo", "ablation", "seed", "profile"} <= set(run.data.tags)
+
+
+def test_a_campaigns_sweep_says_which_campaign_and_why(tmp_path):
+    args = parser().parse_args(SWEEP)
+    plan = plan_sweep(args)
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    campaign = CampaignContext("tiny", ["tiny-a", "tiny-b"], tmp_path / "campaign",
+                               note="the σ grid, after the baseline")
+    description = sweep_description(plan, args, tmp_path / "reports", uri, campaign)
+    assert (f"Part of campaign `tiny`, whose report over all its sweeps is "
+            f"`{tmp_path / 'campaign' / 'report.html'}`") in description
+    assert (f"    python -m tracking.report --tracking-uri {uri} --experiment tiny-a --experiment "
+            f"tiny-b --out {tmp_path / 'campaign'}") in description
+    assert description.endswith("Why this sweep (the campaign file's note): the σ grid, after the "
+                                "baseline")
+    without = sweep_description(plan, args, tmp_path / "reports", uri,
+                                CampaignContext("tiny", ["tiny-a"], tmp_path / "campaign"))
+    assert "Why this sweep" not in without
 
 
 def chromium_dom(url, profile):
