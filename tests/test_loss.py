@@ -193,7 +193,7 @@ def test_noised_copies_make_the_expected_gradient_a_reweighted_bc_gradient():
         assert (gradient - stein(a_neg, lam)).norm() < 0.02 * gradient.norm()
         pull[lam], off_axis = along_bc(gradient, a_pos)
         assert pull[lam] > 0 and off_axis < 0.02, (lam, pull[lam], off_axis)
-    # f (1 - f) <= 1/4: at λ = 1 the pull is about α² s², a fiftieth of λ = 0.5's here
+    # f (1 - f) <= 1/4: at λ = 1 the pull is about α² s², under a fiftieth of λ = 0.5's here
     assert pull[1.0] < 2 * alpha ** 2 * noise_std ** 2 and pull[1.0] < 0.02 * pull[0.5]
 
     a_at_bound = a_pos.clone()
