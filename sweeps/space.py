@@ -4,6 +4,11 @@ Every trial is crossed over tasks x algos x grid values x seeds, and named from 
 (``metaworld-door-open-preforl-sigma=0.02-seed1``), never randomly, so that a resumed sweep and
 MLflow find the same trial again. Every trial's config is built (and so validated) here, before
 Ray starts anything.
+
+Trials are listed (and so run) task by task, and within a task seed by seed, every grid value
+and algo of a seed next to each other: a sweep stopped part-way leaves each compared setting of
+its tasks with the same number of seeds, give or take one, rather than one algo's seeds all
+done and the other's none.
 """
 
 from __future__ import annotations
@@ -106,8 +111,8 @@ def expand_trials(
     names = list(grid)
     varying = [n for n in names if len(grid[n]) > 1]
     trials = []
-    for task, algo, combo, seed in itertools.product(
-        tasks, algos, itertools.product(*(grid[n] for n in names)), range(seeds)
+    for task, seed, combo, algo in itertools.product(
+        tasks, range(seeds), itertools.product(*(grid[n] for n in names)), algos
     ):
         swept = dict(zip(names, combo, strict=True))
         values = {**fixed, **swept, "algo": algo, "seed": seed}

@@ -33,6 +33,26 @@ def test_ablation_grids_cross_tasks_algos_and_seeds():
     assert len(ratio) == 8 and ratio[-1].key.endswith("ratio=inf-alpha=1-seed0")
 
 
+def test_a_sweep_stopped_part_way_leaves_its_compared_settings_balanced():
+    """Trials are listed seed by seed within a task, every (grid value, algo) of a seed together:
+    every prefix of the list, which is what a stopped sweep has finished when trials run in
+    order, gives each setting of a task the same number of seeds, give or take one."""
+    suite = get_suite("metaworld")
+    trials = expand_trials(suite, tasks=["door-open", "hammer"], algos=["preforl", "bc"], seeds=3,
+                           profile="quick", ablation="lambda", overrides={}, grids={})
+    assert [t.key for t in trials[:3]] == ["metaworld-door-open-preforl-lam=0.25-seed0",
+                                           "metaworld-door-open-bc-lam=0.25-seed0",
+                                           "metaworld-door-open-preforl-lam=0.5-seed0"]
+    settings = {(t.algo, t.values["lam"]) for t in trials}
+    assert len(settings) == 6
+    for done in range(1, len(trials) + 1):
+        for task in ("door-open", "hammer"):
+            seeds = [sum(t.task == task and (t.algo, t.values["lam"]) == setting
+                         for t in trials[:done]) for setting in settings]
+            assert max(seeds) - min(seeds) <= 1, (done, task, seeds)
+    assert [t.task for t in trials] == ["door-open"] * 18 + ["hammer"] * 18
+
+
 def test_grid_and_set_values_are_validated_before_anything_runs():
     suite = get_suite("metaworld")
     with pytest.raises(ConfigError, match="lam must be in"):
