@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import json
 import os
+import socket
+import subprocess
+import threading
+import time
 
 import gymnasium as gym
 import metaworld
@@ -197,7 +201,10 @@ def test_a_stash_round_trips_and_one_of_other_code_is_dropped(root):
                                np.ones(2, bool), {}, 7)
     EpisodeStash("ns/task-v0", {"version": 1}).add(0, record)
     EpisodeStash("ns/task-v0", {"version": 1}).add(1, flat)
-    first, second = EpisodeStash("ns/task-v0", {"version": 1}).load()
+    again = EpisodeStash("ns/task-v0", {"version": 1})
+    again.prepare()
+    first, second, third = (again.get(i) for i in range(3))
+    assert third is None
     for key in ("image", "state"):
         np.testing.assert_array_equal(first.observations[key], record.observations[key])
         assert first.observations[key].dtype == record.observations[key].dtype
@@ -206,8 +213,68 @@ def test_a_stash_round_trips_and_one_of_other_code_is_dropped(root):
     np.testing.assert_array_equal(first.infos["success"], record.infos["success"])
     assert first.seed is None and second.seed == 7 and second.infos == {}
     np.testing.assert_array_equal(second.observations, flat.observations)
-    assert EpisodeStash("ns/task-v0", {"version": 2}).load() == []
+    other = EpisodeStash("ns/task-v0", {"version": 2})
+    other.prepare()
+    assert other.get(0) is None and not list((root / ".preforl-partial").rglob("*.npz"))
+    other.clear()
     assert not (root / ".preforl-partial").exists()
+
+
+def test_concurrent_collects_share_the_demos_and_write_the_same_dataset(root, tmp_path,
+                                                                         monkeypatch):
+    """Two collects of one dataset at once (two trials of a task starting together) each make
+    some of the demos, none twice, and the dataset is the one a single collect writes."""
+    real = mw.scripted_episode
+    made: list[tuple[str, int]] = []
+
+    def slow(env, policy, seed, *args):  # long enough for the other collect to claim the next
+        made.append((threading.current_thread().name, seed))
+        time.sleep(0.3)
+        return real(env, policy, seed, *args)
+
+    monkeypatch.setattr(mw, "scripted_episode", slow)
+    threads = [threading.Thread(target=mw.collect, args=(TASK, 6), kwargs={"progress": False},
+                                name=name) for name in ("first", "second")]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert sorted(seed for _, seed in made) == mw.demo_seeds(6)  # each demo made once
+    assert {name for name, _ in made} == {"first", "second"}
+    assert not (root / ".preforl-partial").exists()
+    shared = store.dataset_digest(mw.dataset_id(TASK, 6))
+    monkeypatch.undo()
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "alone"))
+    assert store.dataset_digest(mw.collect(TASK, 6, progress=False)) == shared
+
+
+def test_a_claim_is_taken_over_only_when_its_generator_is_gone(root):
+    from preforl.data import episode_stash
+    from preforl.data.episode_stash import EpisodeStash
+
+    mine, theirs = EpisodeStash("ns/task-v0", {}), EpisodeStash("ns/task-v0", {})
+    mine.prepare()
+    assert mine.claim(0) and not theirs.claim(0)  # live, this host
+    theirs.release(0)  # not theirs to give up
+    assert not theirs.claim(0)
+    mine.release(0)
+    assert theirs.claim(0)
+    ended = subprocess.run(["sh", "-c", "echo $$"], capture_output=True, text=True, check=True)
+    claim = mine.folder / ".000001.claim"
+    claim.write_text(f"{socket.gethostname()} {int(ended.stdout)} killed")
+    assert mine.claim(1) and claim.read_text().startswith(f"{socket.gethostname()} {os.getpid()} ")
+    claim = mine.folder / ".000002.claim"
+    claim.write_text("another-host 1 remote")
+    assert not mine.claim(2)  # another host's claim is trusted while it is recent
+    old = time.time() - episode_stash.STALE_CLAIM_S - 1
+    os.utime(claim, (old, old))
+    assert mine.claim(2)
+    flat = store.MinariEpisode(np.ones((2, 1)), np.ones((1, 1)), np.zeros(1), np.zeros(1, bool),
+                               np.ones(1, bool), {}, 3)
+    theirs.add(3, flat)
+    assert not mine.claim(3)  # stashed already
+    assert sorted(p.name for p in mine.folder.glob(".*.claim")) == [
+        ".000000.claim", ".000001.claim", ".000002.claim"]
 
 
 @pytest.mark.parametrize("where", ["after_create", "inside_hdf5_write"])

@@ -9,13 +9,24 @@ generator's settings and the versions of the packages that make the episodes): a
 other versions is dropped, not mixed in. Generators here are deterministic per episode seed, so
 a resumed generation writes the same dataset as one that was never stopped
 (tests/test_metaworld_data.py).
+
+Concurrent generations of one dataset (two trials of a task starting together on a fresh
+machine) share the work through the stash: a generator ``claim``s an episode before making it
+(a ``.000012.claim`` file created exclusively, naming its host, process and generator), makes
+only the episodes no live generator has claimed, and reads the others' from the stash as they
+come. A claim whose process is gone (killed) is taken over; on another host, sharing the
+stash's folder, a claim is trusted for ``STALE_CLAIM_S``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
+import socket
+import time
+import uuid
 from pathlib import Path
 from typing import Any
 
@@ -26,36 +37,69 @@ from preforl.data.minari_store import MinariEpisode, datasets_root
 __all__ = ["EpisodeStash"]
 
 STASH_FOLDER = ".preforl-partial"
+STALE_CLAIM_S = 3600  # a claim of another host's generator, older than this, is taken over
 
 
 class EpisodeStash:
     def __init__(self, dataset_id: str, fingerprint: dict[str, Any]) -> None:
         self.folder = datasets_root() / STASH_FOLDER / dataset_id
         self.fingerprint = json.dumps(fingerprint, sort_keys=True)
+        self._claimant = f"{socket.gethostname()} {os.getpid()} {uuid.uuid4().hex}"
 
-    def load(self) -> list[MinariEpisode]:
-        """The episodes stashed so far, in order (none if the stash is another generation's)."""
+    def prepare(self) -> None:
+        """Makes the stash this generation's: one that another generation left (other settings
+        or versions) is dropped, one of this generation's, stopped or in progress, is kept."""
         manifest = self.folder / "fingerprint.json"
-        if not manifest.is_file() or manifest.read_text() != self.fingerprint:
+        if manifest.is_file() and manifest.read_text() != self.fingerprint or (
+                not manifest.is_file() and any(self.folder.glob("*.npz"))):
             self.clear()
-            return []
-        records: list[MinariEpisode] = []
-        while (path := self._path(len(records))).is_file():
-            records.append(_read(path))
-        return records
+        self._write_manifest()
+
+    def get(self, index: int) -> MinariEpisode | None:
+        """Episode ``index`` if it is stashed (by this generator or a concurrent one)."""
+        try:
+            return _read(self._path(index))
+        except FileNotFoundError:
+            return None
+
+    def claim(self, index: int) -> bool:
+        """Whether this generator may make episode ``index`` now: True once it holds the claim,
+        False if the episode is stashed or a live generator holds its claim."""
+        path = self._claim_path(index)
+        for _ in range(2):
+            if self._path(index).is_file():
+                return False
+            try:
+                self.folder.mkdir(parents=True, exist_ok=True)
+                with open(path, "x") as f:
+                    f.write(self._claimant)
+                return True
+            except FileExistsError:
+                if not _stale(path):
+                    return False
+                stale = path.with_name(f"{path.name}.{uuid.uuid4().hex}.stale")
+                with contextlib.suppress(FileNotFoundError):  # another may take it over first
+                    os.replace(path, stale)
+                    stale.unlink()
+        return False
+
+    def release(self, index: int) -> None:
+        """Gives up this generator's claim on episode ``index`` (stashed, or not to be made)."""
+        path = self._claim_path(index)
+        with contextlib.suppress(OSError):
+            if path.read_text() == self._claimant:
+                path.unlink()
 
     def add(self, index: int, record: MinariEpisode) -> None:
         """Stashes episode ``index``. A stash removed meanwhile (a concurrent generation of the
         same dataset finished and cleared it) is made again."""
         for _ in range(2):
             try:
-                self.folder.mkdir(parents=True, exist_ok=True)
-                manifest = self.folder / "fingerprint.json"
-                if not manifest.is_file():
-                    _write_atomic(manifest, lambda f: f.write(self.fingerprint.encode()))
+                self._write_manifest()
                 # ignore: mypy matches **arrays against savez's allow_pickle: bool too
                 _write_atomic(self._path(index),
                               lambda f: np.savez(f, **_arrays(record)))  # type: ignore[arg-type]
+                self.release(index)
                 return
             except FileNotFoundError:
                 continue
@@ -71,8 +115,37 @@ class EpisodeStash:
             except OSError:  # not empty (another dataset's stash), or already gone
                 break
 
+    def _write_manifest(self) -> None:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        manifest = self.folder / "fingerprint.json"
+        if not manifest.is_file():
+            _write_atomic(manifest, lambda f: f.write(self.fingerprint.encode()))
+
     def _path(self, index: int) -> Path:
         return self.folder / f"{index:06d}.npz"
+
+    def _claim_path(self, index: int) -> Path:
+        return self.folder / f".{index:06d}.claim"
+
+
+def _stale(claim: Path) -> bool:
+    """Whether ``claim``'s generator is gone: its process has ended (this host), or the claim
+    is older than ``STALE_CLAIM_S`` (another host). A claim that cannot be read yet (being
+    written, or just removed) is live."""
+    try:
+        host, pid, _ = claim.read_text().split(" ")
+        age = time.time() - claim.stat().st_mtime
+    except (OSError, ValueError):
+        return False
+    if host != socket.gethostname():
+        return age > STALE_CLAIM_S
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # alive, another user's
+        return False
+    return False
 
 
 def _write_atomic(path: Path, write: Any) -> None:

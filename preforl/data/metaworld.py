@@ -44,7 +44,9 @@ from __future__ import annotations
 
 import importlib.metadata
 import json
+import time
 import warnings
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Literal, cast
 
 import gymnasium as gym
@@ -78,6 +80,7 @@ __all__ = ["ENV_ID", "EVAL_SEED_BASE", "MAX_EPISODE_STEPS", "SEED_BLOCK", "Seede
 ENV_ID = "preforl/MetaWorld-v0"
 MAX_EPISODE_STEPS = 500
 HOLD_STEPS = 25
+_WAIT_S = 1.0  # how often a collect looks for the episodes a concurrent collect is making
 DEMO_SEED_BASE = 0
 CAMERA = "corner2"
 RENDER_KWARGS: dict[str, Any] = {"render_mode": "rgb_array", "camera_name": CAMERA, "width": IMAGE_SIZE,
@@ -221,7 +224,9 @@ def collect(
 ) -> str:
     """Collects scripted demos as a Minari dataset (cached) and returns its id; ``obs="image"``
     also records 84x84 frames (slow on a CPU: docs/benchmarks.md, "Rendering"). Finished
-    demos are stashed as they come (``EpisodeStash``): a stopped collect resumes there."""
+    demos are stashed as they come (``EpisodeStash``): a stopped collect resumes there, and
+    concurrent collects of one dataset (trials of a task starting together) share the demos
+    between them instead of each making all of them."""
     name = env_name(task)
     if episodes < 1 or hold_steps < 0:
         raise ValueError(f"need episodes >= 1 and hold_steps >= 0, got {episodes}, {hold_steps}")
@@ -240,18 +245,17 @@ def collect(
     requirements = [f"metaworld=={importlib.metadata.version('metaworld')}",
                     f"mujoco=={importlib.metadata.version('mujoco')}"]
     stash = EpisodeStash(did, {"env_kwargs": env_kwargs, "requirements": requirements})
-    records = stash.load()  # the demos of a collect that was stopped
-    n_success = sum(bool(r.infos["success"].any()) for r in records)
+    stash.prepare()
     try:
         with warnings.catch_warnings():  # the scripted policies warn about their gains
             warnings.filterwarnings("ignore", message="Constant.*too high")
-            bar = tqdm(seeds[len(records):], desc=f"collect {task}", unit="ep",
-                       disable=not progress, initial=len(records), total=len(seeds))
-            for s in bar:
-                records.append(scripted_episode(env, policy, s, hold_steps, render))
-                stash.add(len(records) - 1, records[-1])
-                n_success += bool(records[-1].infos["success"].any())
-                bar.set_postfix(success=n_success)
+            with tqdm(desc=f"collect {task}", unit="ep", disable=not progress,
+                      total=len(seeds)) as bar:
+                records = _stashed_or_made(stash, seeds, bar, lambda s: scripted_episode(
+                    env, policy, s, hold_steps, render), published=lambda: dataset_exists(did))
+        if records is None:  # a concurrent collect wrote the dataset
+            return did
+        n_success = sum(bool(r.infos["success"].any()) for r in records)
         images = (f" Observations: {IMAGE_SIZE}x{IMAGE_SIZE} uint8 RGB frames (H, W, 3) of "
                   f"camera {CAMERA} ('image') and the state vector ('state')." if render else "")
         write_dataset(
@@ -270,6 +274,40 @@ def collect(
     finally:
         env.close()
     return did
+
+
+def _stashed_or_made(stash: EpisodeStash, seeds: list[int], bar: Any,
+                     make: Callable[[int], MinariEpisode],
+                     published: Callable[[], bool]) -> list[MinariEpisode] | None:
+    """The episodes of ``seeds``, in order: those stashed (by a stopped collect, or by a
+    concurrent one as they come) are read, the others claimed and made (``EpisodeStash``);
+    None once ``published()`` says a concurrent collect wrote the dataset."""
+    records: dict[int, MinariEpisode] = {}
+    claimed: int | None = None
+    try:
+        while len(records) < len(seeds):
+            found = False
+            for index in (i for i in range(len(seeds)) if i not in records):
+                if published():
+                    return None
+                record = stash.get(index)
+                if record is None and stash.claim(index):
+                    claimed = index
+                    record = make(seeds[index])
+                    stash.add(index, record)
+                    claimed = None
+                if record is not None:
+                    records[index] = record
+                    found = True
+                    bar.update(1)
+                    bar.set_postfix(success=sum(bool(r.infos["success"].any())
+                                                for r in records.values()))
+            if not found:  # what is left is being made by another collect
+                time.sleep(_WAIT_S)
+    finally:
+        if claimed is not None:  # stopped while making it: let a later collect make it
+            stash.release(claimed)
+    return [records[i] for i in range(len(seeds))]
 
 
 def load(task: str, episodes: int = 50, seed: int = 0, hold_steps: int = HOLD_STEPS,
