@@ -140,11 +140,11 @@ def _stale(claim: Path) -> bool:
     if host != socket.gethostname():
         return age > STALE_CLAIM_S
     try:
-        os.kill(int(pid), 0)
+        os.kill(int(pid), 0)  # signal 0: is the process there?
     except ProcessLookupError:
         return True
-    except PermissionError:  # alive, another user's
-        return False
+    except PermissionError:  # there, another user's
+        pass
     return False
 
 
