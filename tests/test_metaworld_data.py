@@ -248,6 +248,38 @@ def test_concurrent_collects_share_the_demos_and_write_the_same_dataset(root, tm
     assert store.dataset_digest(mw.collect(TASK, 6, progress=False)) == shared
 
 
+def test_a_collect_reads_what_others_stashed_and_its_bar_counts_every_demo(root):
+    from preforl.data.episode_stash import EpisodeStash
+
+    def episode(seed):
+        return store.MinariEpisode(np.full((2, 1), seed), np.ones((1, 1)), np.zeros(1),
+                                   np.zeros(1, bool), np.ones(1, bool),
+                                   {"success": np.array([seed % 2 == 0])}, seed)
+
+    other, mine = EpisodeStash("ns/task-v0", {}), EpisodeStash("ns/task-v0", {})
+    mine.prepare()
+    made, counted = [], []
+
+    class Bar:
+        def update(self, n):
+            counted.append(n)
+
+        def set_postfix(self, success):
+            self.success = success
+
+    def make(seed):
+        made.append(seed)
+        if seed == 10:  # meanwhile the other collect stashes demos 1 and 3
+            other.add(1, episode(11))
+            other.add(3, episode(13))
+        return episode(seed)
+
+    bar = Bar()
+    records = mw._stashed_or_made(mine, [10, 11, 12, 13, 14], bar, make, published=lambda: False)
+    assert made == [10, 12, 14] and [r.seed for r in records] == [10, 11, 12, 13, 14]
+    assert sum(counted) == 5 and bar.success == 3
+
+
 def test_a_claim_is_taken_over_only_when_its_generator_is_gone(root):
     from preforl.data import episode_stash
     from preforl.data.episode_stash import EpisodeStash

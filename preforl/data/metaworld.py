@@ -281,29 +281,32 @@ def _stashed_or_made(stash: EpisodeStash, seeds: list[int], bar: Any,
                      published: Callable[[], bool]) -> list[MinariEpisode] | None:
     """The episodes of ``seeds``, in order: those stashed (by a stopped collect, or by a
     concurrent one as they come) are read, the others claimed and made (``EpisodeStash``);
-    None once ``published()`` says a concurrent collect wrote the dataset."""
+    None once ``published()`` says a concurrent collect wrote the dataset. Before each episode
+    it makes, a collect reads what the others stashed meanwhile, so ``bar`` counts them all."""
     records: dict[int, MinariEpisode] = {}
+
+    def keep(index: int, record: MinariEpisode) -> None:
+        records[index] = record
+        bar.update(1)
+        bar.set_postfix(success=sum(bool(r.infos["success"].any()) for r in records.values()))
+
     claimed: int | None = None
     try:
         while len(records) < len(seeds):
-            found = False
-            for index in (i for i in range(len(seeds)) if i not in records):
-                if published():
-                    return None
-                record = stash.get(index)
-                if record is None and stash.claim(index):
-                    claimed = index
-                    record = make(seeds[index])
-                    stash.add(index, record)
-                    claimed = None
-                if record is not None:
-                    records[index] = record
-                    found = True
-                    bar.update(1)
-                    bar.set_postfix(success=sum(bool(r.infos["success"].any())
-                                                for r in records.values()))
-            if not found:  # what is left is being made by another collect
+            if published():
+                return None
+            missing = [i for i in range(len(seeds)) if i not in records]
+            for index in missing:
+                if (record := stash.get(index)) is not None:
+                    keep(index, record)
+            claimed = next((i for i in missing if i not in records and stash.claim(i)), None)
+            if claimed is None:  # what is left is being made by another collect
                 time.sleep(_WAIT_S)
+                continue
+            record = make(seeds[claimed])
+            stash.add(claimed, record)
+            keep(claimed, record)
+            claimed = None
     finally:
         if claimed is not None:  # stopped while making it: let a later collect make it
             stash.release(claimed)
