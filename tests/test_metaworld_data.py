@@ -275,7 +275,7 @@ def test_a_collect_reads_what_others_stashed_and_its_bar_counts_every_demo(root)
         return episode(seed)
 
     bar = Bar()
-    records = mw._stashed_or_made(mine, [10, 11, 12, 13, 14], bar, make, published=lambda: False)
+    records = mine.gather([10, 11, 12, 13, 14], make, bar=bar, published=lambda: False)
     assert made == [10, 12, 14] and [r.seed for r in records] == [10, 11, 12, 13, 14]
     assert sum(counted) == 5 and bar.success == 3
 

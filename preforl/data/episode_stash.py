@@ -27,6 +27,7 @@ import shutil
 import socket
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +39,7 @@ __all__ = ["EpisodeStash"]
 
 STASH_FOLDER = ".preforl-partial"
 STALE_CLAIM_S = 3600  # a claim of another host's generator, older than this, is taken over
+WAIT_S = 1.0  # how often a generation looks for the episodes a concurrent one is making
 
 
 class EpisodeStash:
@@ -50,10 +52,48 @@ class EpisodeStash:
         """Makes the stash this generation's: one that another generation left (other settings
         or versions) is dropped, one of this generation's, stopped or in progress, is kept."""
         manifest = self.folder / "fingerprint.json"
-        if manifest.is_file() and manifest.read_text() != self.fingerprint or (
-                not manifest.is_file() and any(self.folder.glob("*.npz"))):
+        ours = (manifest.read_text() == self.fingerprint if manifest.is_file()
+                else not any(self.folder.glob("*.npz")))
+        if not ours:
             self.clear()
         self._write_manifest()
+
+    def gather(self, seeds: list[int], make: Callable[[int], MinariEpisode], *, bar: Any,
+               published: Callable[[], bool]) -> list[MinariEpisode] | None:
+        """The episodes of ``seeds``, in order: those stashed (by a stopped generation, or by a
+        concurrent one as they come) are read, the others claimed, made by ``make(seed)`` and
+        stashed; None once ``published()`` says a concurrent generation wrote the dataset.
+        Before each episode it makes, it reads what the others stashed meanwhile, so ``bar``
+        (a tqdm) counts them all."""
+        records: dict[int, MinariEpisode] = {}
+
+        def keep(index: int, record: MinariEpisode) -> None:
+            records[index] = record
+            bar.update(1)
+            bar.set_postfix(success=sum(bool(r.infos["success"].any())
+                                        for r in records.values()))
+
+        claimed: int | None = None
+        try:
+            while len(records) < len(seeds):
+                if published():
+                    return None
+                missing = [i for i in range(len(seeds)) if i not in records]
+                for index in missing:
+                    if (record := self.get(index)) is not None:
+                        keep(index, record)
+                claimed = next((i for i in missing if i not in records and self.claim(i)), None)
+                if claimed is None:  # what is left is being made by another generation
+                    time.sleep(WAIT_S)
+                    continue
+                record = make(seeds[claimed])
+                self.add(claimed, record)
+                keep(claimed, record)
+                claimed = None
+        finally:
+            if claimed is not None:  # stopped while making it: let a later generation make it
+                self.release(claimed)
+        return [records[i] for i in range(len(seeds))]
 
     def get(self, index: int) -> MinariEpisode | None:
         """Episode ``index`` if it is stashed (by this generator or a concurrent one)."""

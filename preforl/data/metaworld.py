@@ -44,9 +44,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import json
-import time
 import warnings
-from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Literal, cast
 
 import gymnasium as gym
@@ -80,7 +78,6 @@ __all__ = ["ENV_ID", "EVAL_SEED_BASE", "MAX_EPISODE_STEPS", "SEED_BLOCK", "Seede
 ENV_ID = "preforl/MetaWorld-v0"
 MAX_EPISODE_STEPS = 500
 HOLD_STEPS = 25
-_WAIT_S = 1.0  # how often a collect looks for the episodes a concurrent collect is making
 DEMO_SEED_BASE = 0
 CAMERA = "corner2"
 RENDER_KWARGS: dict[str, Any] = {"render_mode": "rgb_array", "camera_name": CAMERA, "width": IMAGE_SIZE,
@@ -251,8 +248,9 @@ def collect(
             warnings.filterwarnings("ignore", message="Constant.*too high")
             with tqdm(desc=f"collect {task}", unit="ep", disable=not progress,
                       total=len(seeds)) as bar:
-                records = _stashed_or_made(stash, seeds, bar, lambda s: scripted_episode(
-                    env, policy, s, hold_steps, render), published=lambda: dataset_exists(did))
+                records = stash.gather(seeds, lambda s: scripted_episode(
+                    env, policy, s, hold_steps, render), bar=bar,
+                    published=lambda: dataset_exists(did))
         if records is None:  # a concurrent collect wrote the dataset
             return did
         n_success = sum(bool(r.infos["success"].any()) for r in records)
@@ -274,43 +272,6 @@ def collect(
     finally:
         env.close()
     return did
-
-
-def _stashed_or_made(stash: EpisodeStash, seeds: list[int], bar: Any,
-                     make: Callable[[int], MinariEpisode],
-                     published: Callable[[], bool]) -> list[MinariEpisode] | None:
-    """The episodes of ``seeds``, in order: those stashed (by a stopped collect, or by a
-    concurrent one as they come) are read, the others claimed and made (``EpisodeStash``);
-    None once ``published()`` says a concurrent collect wrote the dataset. Before each episode
-    it makes, a collect reads what the others stashed meanwhile, so ``bar`` counts them all."""
-    records: dict[int, MinariEpisode] = {}
-
-    def keep(index: int, record: MinariEpisode) -> None:
-        records[index] = record
-        bar.update(1)
-        bar.set_postfix(success=sum(bool(r.infos["success"].any()) for r in records.values()))
-
-    claimed: int | None = None
-    try:
-        while len(records) < len(seeds):
-            if published():
-                return None
-            missing = [i for i in range(len(seeds)) if i not in records]
-            for index in missing:
-                if (record := stash.get(index)) is not None:
-                    keep(index, record)
-            claimed = next((i for i in missing if i not in records and stash.claim(i)), None)
-            if claimed is None:  # what is left is being made by another collect
-                time.sleep(_WAIT_S)
-                continue
-            record = make(seeds[claimed])
-            stash.add(claimed, record)
-            keep(claimed, record)
-            claimed = None
-    finally:
-        if claimed is not None:  # stopped while making it: let a later collect make it
-            stash.release(claimed)
-    return [records[i] for i in range(len(seeds))]
 
 
 def load(task: str, episodes: int = 50, seed: int = 0, hold_steps: int = HOLD_STEPS,
