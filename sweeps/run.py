@@ -51,6 +51,7 @@ from sweeps.space import (  # noqa: E402
     expand_trials,
     parse_grids,
 )
+from sweeps.tune_state import put_trials_in_plan_order, tune_state_saved  # noqa: E402
 from tracking.mlflow_logger import TrackingError, make_client  # noqa: E402
 from tracking.ui import ui_lines  # noqa: E402
 
@@ -59,8 +60,7 @@ if TYPE_CHECKING:
 
     from sweeps.campaign import CampaignArchive
 
-__all__ = ["SweepPlan", "main", "parser", "plan_sweep", "run_campaign",
-           "run_sweep", "tune_state_saved"]
+__all__ = ["SweepPlan", "main", "parser", "plan_sweep", "run_campaign", "run_sweep"]
 
 
 def main(argv: list[str] | None = None, trainable: Any = None) -> int:
@@ -312,6 +312,7 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
                                 parameter_columns=table_parameters(trials))
     resumed = args.resume and tune_state_saved(storage / experiment)
     if resumed:
+        put_trials_in_plan_order(storage / experiment, [t.key for t in trials])
         with callback.restoring():  # the restored callbacks log where this command says
             tuner = tune.Tuner.restore(str(storage / experiment), runnable,
                                        resume_unfinished=True, resume_errored=True)
@@ -347,14 +348,6 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
     write_report(tracking_uri, [experiment], report_dir)
     return sweep_exit_code(storage / experiment,
                            [(spec.key, error) for spec, _, error in rows if error is not None])
-
-
-def tune_state_saved(folder: Path) -> bool:
-    """Whether Tune saved a sweep's state in ``folder`` (``experiment_state-*.json``, written at
-    its first step). A driver killed before that leaves ``tuner.pkl`` alone, which Tune cannot
-    restore (it keeps no search space there: the restored trials have no config), so
-    ``--resume`` starts such a sweep anew in the same folder; MLflow finds its runs again."""
-    return any(folder.glob("experiment_state-*.json"))
 
 
 if __name__ == "__main__":

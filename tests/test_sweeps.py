@@ -205,6 +205,31 @@ def test_a_resumed_sweep_logs_what_its_run_lacks_from_rays_storage(local_ray, tm
     assert records[1][2]["eval/score"] and records[1][3] == ["checkpoint/checkpoint.pt"]
 
 
+def test_a_restored_sweep_starts_its_pending_trials_in_the_plans_order(tmp_path):
+    """Tune saves a sweep's trials from a set, in any order, and a restored sweep starts its
+    pending trials in the saved order; --resume puts them back in the plan's, seed by seed.
+    Here the saved order is reversed, the worst Tune could write: without the reordering the
+    resumed sweep would start seed 1's BC first. One trial runs at a time (LOCAL: 2 CPUs)."""
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    folder = tmp_path / "ray" / "order"
+    argv = [sys.executable, "sweeps/run.py", *LOCAL, "--algos", "preforl,bc", "--seeds", "2",
+            "--storage", str(tmp_path / "ray"), "--tracking-uri", uri, "--experiment", "order"]
+    env = driver_env(tmp_path)
+    assert start_and_stop(argv, env, folder, "*/checkpoint_000000", signal.SIGINT,
+                          300) == INTERRUPTED
+    for path in folder.glob("experiment_state-*.json"):
+        state = json.loads(path.read_text())
+        state["trial_data"].reverse()
+        path.write_text(json.dumps(state))
+    resumed = subprocess.run([*argv, "--resume"], cwd=ROOT, env=env, capture_output=True,
+                             text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    _, _, kids = sweep_runs(uri, "order")  # a trial's run starts at its first report
+    assert [r.info.run_name for r in sorted(kids, key=lambda r: r.info.start_time)] == [
+        f"metaworld-button-press-{algo}-seed{seed}" for seed in (0, 1) for algo in ("preforl", "bc")]
+    assert all(r.info.status == "FINISHED" for r in kids)
+
+
 def crash_once_trainable(trial):
     """train_trial, but the first attempt dies right after its first report."""
     from ray import tune

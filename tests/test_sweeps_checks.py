@@ -2,6 +2,8 @@
 Ray starts, and the MLflow callback's resume and replay rules (no Ray). The sweeps on local
 Ray are in tests/test_sweeps.py."""
 
+import json
+import os
 import subprocess
 import sys
 
@@ -51,6 +53,36 @@ def test_a_sweep_stopped_part_way_leaves_its_compared_settings_balanced():
                          for t in trials[:done]) for setting in settings]
             assert max(seeds) - min(seeds) <= 1, (done, task, seeds)
     assert [t.task for t in trials] == ["door-open"] * 18 + ["hammer"] * 18
+
+
+def test_tune_state_trials_are_put_in_plan_order_and_the_rest_of_the_file_kept(tmp_path):
+    """The state file's layout as Tune 2.5x writes it: ``trial_data`` holds [trial JSON,
+    runtime JSON] pairs; the sweep's spec key is in the trial's config."""
+    from sweeps.tune_state import put_trials_in_plan_order
+
+    def trial(key):
+        return [json.dumps({"trial_id": key, "config": {"spec": {"key": key}}}), "{}"]
+
+    plan = ["s0-preforl", "s0-bc", "s1-preforl", "s1-bc"]
+    saved = {"trial_data": [trial(k) for k in ("s1-bc", "gone", "s0-bc", "s1-preforl",
+                                               "s0-preforl")],
+             "runner_data": {"_earliest_stopping_actor": float("inf")}, "stats": {"t": 1}}
+    path = tmp_path / "experiment_state-2026-12-22_03-08-22.json"
+    path.write_text(json.dumps(saved))
+    put_trials_in_plan_order(tmp_path, plan)
+    state = json.loads(path.read_text())
+    assert [json.loads(t[0])["trial_id"] for t in state["trial_data"]] == [*plan, "gone"]
+    assert {k: v for k, v in state.items() if k != "trial_data"} == {
+        k: v for k, v in saved.items() if k != "trial_data"}
+    written = path.stat().st_mtime_ns
+    os.utime(path, ns=(written - 10**9, written - 10**9))
+    put_trials_in_plan_order(tmp_path, plan)  # in order already: not written again
+    assert path.stat().st_mtime_ns == written - 10**9
+    unknown = tmp_path / "experiment_state-2026-12-22_03-09-00.json"
+    unknown.write_text(json.dumps({"trial_data": [["not json", "{}"]]}))
+    put_trials_in_plan_order(tmp_path, plan)  # a layout it does not know: left alone
+    assert json.loads(unknown.read_text()) == {"trial_data": [["not json", "{}"]]}
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name, unknown.name]
 
 
 def test_grid_and_set_values_are_validated_before_anything_runs():
