@@ -205,11 +205,15 @@ def test_a_resumed_sweep_logs_what_its_run_lacks_from_rays_storage(local_ray, tm
     assert records[1][2]["eval/score"] and records[1][3] == ["checkpoint/checkpoint.pt"]
 
 
+# slow (pytest -m slow; 85-97 s beside a campaign): two driver starts. The default run tests the
+# reordering itself (tests/test_sweeps_checks.py)
+@pytest.mark.slow
 def test_a_restored_sweep_starts_its_pending_trials_in_the_plans_order(tmp_path):
     """Tune saves a sweep's trials from a set, in any order, and a restored sweep starts its
     pending trials in the saved order; --resume puts them back in the plan's, seed by seed.
-    Here the saved order is reversed, the worst Tune could write: without the reordering the
-    resumed sweep would start seed 1's BC first. One trial runs at a time (LOCAL: 2 CPUs)."""
+    Here the sweep is stopped (Ctrl-C) at its first checkpoint and its saved order reversed:
+    without the reordering the resumed sweep would start seed 1's BC before seed 0's. One trial
+    runs at a time (LOCAL: 2 CPUs)."""
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     folder = tmp_path / "ray" / "order"
     argv = [sys.executable, "sweeps/run.py", *LOCAL, "--algos", "preforl,bc", "--seeds", "2",
