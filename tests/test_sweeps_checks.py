@@ -56,7 +56,7 @@ def test_a_sweep_stopped_part_way_leaves_its_compared_settings_balanced():
 
 
 def test_tune_state_trials_are_put_in_plan_order_and_the_rest_of_the_file_kept(tmp_path):
-    """The state file's layout as Tune 2.5x writes it: ``trial_data`` holds [trial JSON,
+    """The state file's layout as Ray Tune 2.61 writes it: ``trial_data`` holds [trial JSON,
     runtime JSON] pairs; the sweep's spec key is in the trial's config."""
     from sweeps.tune_state import put_trials_in_plan_order
 
