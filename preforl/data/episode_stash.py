@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from preforl.data.minari_store import MinariEpisode, datasets_root
+from preforl.data.minari_store import MinariEpisode, datasets_root, success_from_infos
 
 __all__ = ["EpisodeStash"]
 
@@ -66,12 +66,14 @@ class EpisodeStash:
         Before each episode it makes, it reads what the others stashed meanwhile, so ``bar``
         (a tqdm) counts them all."""
         records: dict[int, MinariEpisode] = {}
+        successes = 0
 
         def keep(index: int, record: MinariEpisode) -> None:
+            nonlocal successes
             records[index] = record
+            successes += success_from_infos(record)
             bar.update(1)
-            bar.set_postfix(success=sum(bool(r.infos["success"].any())
-                                        for r in records.values()))
+            bar.set_postfix(success=successes)
 
         claimed: int | None = None
         try:

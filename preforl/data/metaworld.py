@@ -253,7 +253,7 @@ def collect(
                     published=lambda: dataset_exists(did))
         if records is None:  # a concurrent collect wrote the dataset
             return did
-        n_success = sum(bool(r.infos["success"].any()) for r in records)
+        n_success = sum(success_from_infos(r) for r in records)
         images = (f" Observations: {IMAGE_SIZE}x{IMAGE_SIZE} uint8 RGB frames (H, W, 3) of "
                   f"camera {CAMERA} ('image') and the state vector ('state')." if render else "")
         write_dataset(
