@@ -251,9 +251,36 @@ def _key(suite: Suite, task: str, config: TrainConfig, threads: int) -> str:
     sizes = {name: getattr(config, name) for name in (
         "obs", "encoder", "hidden", "batch_size", "k", "precision", "policy", "operators",
         "algo")}
-    machine = f"{platform.machine()}-{platform.processor() or platform.node()}-{os.cpu_count()}"
-    return json.dumps([suite.name, task, sizes, threads, torch.__version__, machine],
+    return json.dumps([suite.name, task, sizes, threads, torch.__version__, _machine()],
                       sort_keys=True, default=str)
+
+
+@functools.cache
+def _machine(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+    """This machine as the cache tells machines apart: architecture, CPU and CPU count. The CPU
+    is read from ``/proc/cpuinfo`` where there is one (host names do not tell machines apart:
+    every VM this project's campaign ran on was named ``vm``), else from ``platform``."""
+    try:
+        cpu = cpu_model(cpuinfo.read_text())
+    except OSError:
+        cpu = ""
+    return f"{platform.machine()}-{cpu or platform.processor() or platform.node()}-{os.cpu_count()}"
+
+
+def cpu_model(cpuinfo: str) -> str:
+    """The first CPU's model name, family and model number in ``/proc/cpuinfo``'s text
+    (``AMD EPYC family 25 model 1``: one model name can cover CPU generations); "" if none."""
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        if not line.strip():
+            break  # the end of the first processor's block
+        name, _, value = line.partition(":")
+        fields.setdefault(name.strip(), value.strip())
+    if not fields.get("model name"):
+        return ""
+    numbers = [f"{label} {fields[key]}" for key, label in (("cpu family", "family"),
+                                                         ("model", "model")) if fields.get(key)]
+    return " ".join([fields["model name"], *numbers])
 
 
 def _cache_path() -> Path:

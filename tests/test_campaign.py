@@ -221,6 +221,34 @@ def test_the_estimate_uses_what_finished_trials_of_a_kind_took(tmp_path, monkeyp
     assert hammer.source == "kin" and hammer.episode_seconds == pytest.approx(6.5 / 22)
 
 
+def test_the_calibration_cache_tells_cpus_apart_by_model_not_host_name(tmp_path, monkeypatch):
+    """Two VMs named alike with one model name over two CPU generations (Zen 3 and Zen 4, as
+    lscpu showed this project's machines) get two machine keys; the first processor's block is
+    read, and a cpuinfo without a model name gives "" (the key then falls back to platform)."""
+    import platform
+
+    from sweeps.estimate import _machine, cpu_model
+
+    def cpuinfo(model: int) -> str:
+        block = (f"processor\t: {{n}}\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\n"
+                 f"model\t\t: {model}\nmodel name\t: AMD EPYC\nflags\t\t: fpu avx2\n")
+        return block.format(n=0) + "\n" + block.format(n=1).replace("AMD EPYC", "other") + "\n"
+
+    assert cpu_model(cpuinfo(1)) == "AMD EPYC family 25 model 1"
+    assert cpu_model(cpuinfo(17)) == "AMD EPYC family 25 model 17"
+    assert cpu_model("processor\t: 0\nBogoMIPS\t: 50.00\nCPU part\t: 0xd0c\n") == ""
+    assert cpu_model("") == ""
+
+    monkeypatch.setattr(platform, "node", lambda: "vm")
+    zen3, zen4, arm = tmp_path / "zen3", tmp_path / "zen4", tmp_path / "arm"
+    zen3.write_text(cpuinfo(1))
+    zen4.write_text(cpuinfo(17))
+    arm.write_text("processor\t: 0\nCPU part\t: 0xd0c\n")
+    assert _machine(zen3) != _machine(zen4)
+    assert "model 1-" in _machine(zen3) and "vm" not in _machine(zen3) + _machine(zen4)
+    assert _machine(arm) == _machine(tmp_path / "none")  # no model name, or no file: platform
+
+
 def _stops_its_driver(config):
     """With a driver to stop, trial 0 reports, then signals it as Ctrl-C would (SIGUSR1: Tune's
     same handler, without pytest's KeyboardInterrupt) and waits to be stopped; without one,
