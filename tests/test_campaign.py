@@ -230,9 +230,11 @@ def test_the_calibration_cache_tells_cpus_apart_by_model_not_host_name(tmp_path,
     from sweeps.estimate import _machine, cpu_model
 
     def cpuinfo(model: int) -> str:
-        block = (f"processor\t: {{n}}\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\n"
-                 f"model\t\t: {model}\nmodel name\t: AMD EPYC\nflags\t\t: fpu avx2\n")
-        return block.format(n=0) + "\n" + block.format(n=1).replace("AMD EPYC", "other") + "\n"
+        def block(processor: int, name: str) -> str:
+            return (f"processor\t: {processor}\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\n"
+                    f"model\t\t: {model}\nmodel name\t: {name}\nflags\t\t: fpu avx2\n\n")
+
+        return block(0, "AMD EPYC") + block(1, "other")
 
     assert cpu_model(cpuinfo(1)) == "AMD EPYC family 25 model 1"
     assert cpu_model(cpuinfo(17)) == "AMD EPYC family 25 model 17"
