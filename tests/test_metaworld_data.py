@@ -309,6 +309,33 @@ def test_a_claim_is_taken_over_only_when_its_generator_is_gone(root):
         ".000000.claim", ".000001.claim", ".000002.claim"]
 
 
+def test_two_threads_writing_one_stash_file_at_once_both_succeed(tmp_path):
+    """Two generations in one process (threads) may write the manifest together: both hold
+    their temporary file open at once, and each rename must still find its own."""
+    from preforl.data.episode_stash import _write_atomic
+
+    both_open = threading.Barrier(2, timeout=10)
+    failures: list[BaseException] = []
+
+    def write(text: bytes) -> None:
+        def slow(f):
+            f.write(text)
+            both_open.wait()
+        try:
+            _write_atomic(tmp_path / "fingerprint.json", slow)
+        except OSError as error:  # the rename of a temporary file another writer took
+            failures.append(error)
+
+    threads = [threading.Thread(target=write, args=(b"{}",)) for _ in range(2)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert failures == []
+    assert [p.name for p in tmp_path.iterdir()] == ["fingerprint.json"]
+    assert (tmp_path / "fingerprint.json").read_bytes() == b"{}"
+
+
 @pytest.mark.parametrize("where", ["after_create", "inside_hdf5_write"])
 def test_interrupted_write_leaves_nothing(root, monkeypatch, where):
     if where == "after_create":

@@ -191,7 +191,9 @@ def _stale(claim: Path) -> bool:
 
 
 def _write_atomic(path: Path, write: Any) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    """Writes ``path`` whole or not at all. The temporary name is this writer's alone (not only
+    its process's: two generations in one process's threads may write the manifest together)."""
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     with open(tmp, "wb") as f:
         write(f)
     os.replace(tmp, path)
