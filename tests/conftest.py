@@ -1,5 +1,6 @@
-"""Shared fixtures: a synthetic toy dataset whose expert action is a known function of state,
-and a local 2-core Ray for the modules that run real sweeps, with a reader of their runs."""
+"""Shared fixtures: an empty Minari datasets folder per test, a synthetic toy dataset whose expert
+action is a known function of state, and a local 2-core Ray for the modules that run real
+sweeps, with a reader of their runs."""
 
 import contextlib
 import os
@@ -38,6 +39,14 @@ def make_toy_dataset(n_success=16, n_failure=8, length=60, seed=0, short_every=0
         rewards = -np.linalg.norm(actions - expert, axis=1)
         episodes.append(Episode(obs, actions, rewards, success))
     return TrajectoryDataset.from_episodes(episodes, -np.ones(TOY_ACT), np.ones(TOY_ACT), "toy")
+
+
+@pytest.fixture
+def root(tmp_path, monkeypatch):
+    """An empty Minari datasets folder of the test's own (``MINARI_DATASETS_PATH``)."""
+    path = tmp_path / "datasets"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(path))
+    return path
 
 
 @pytest.fixture
