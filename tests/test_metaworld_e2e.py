@@ -3,7 +3,6 @@
 import json
 
 import numpy as np
-import pytest
 
 from preforl.__main__ import main
 from preforl.data import metaworld
@@ -12,13 +11,7 @@ from tests.conftest import assert_matches_one_env_loop
 TASK = "button-press"  # short scripted demos: fast to collect
 
 
-@pytest.fixture
-def datasets(tmp_path, monkeypatch):
-    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
-    return tmp_path / "datasets"
-
-
-def test_train_command_end_to_end_and_resume(datasets, tmp_path, capsys):
+def test_train_command_end_to_end_and_resume(root, tmp_path, capsys):
     out = tmp_path / "run"
     argv = ["train", "--suite", "metaworld", "--task", TASK, "--profile", "quick",
             "--set", "steps=30", "--set", "hidden=32,32", "--set", "eval_episodes=2",

@@ -18,12 +18,6 @@ from tests.minari_fixtures import rollout_dataset
 REFS = {"ref_min_score": -50.0, "ref_max_score": 3000.0}
 
 
-@pytest.fixture
-def root(tmp_path, monkeypatch):
-    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
-    return tmp_path / "datasets"
-
-
 def door_human(**kwargs):
     kwargs.setdefault("success_episodes", (0, 1))
     kwargs.setdefault("extra_metadata", REFS)

@@ -18,12 +18,6 @@ pytestmark = pytest.mark.filterwarnings("ignore:.*AntMaze_UMaze-v4 is out of dat
 CONTINUING = {"continuing_task": True, "reset_target": False}  # as Minari recorded them
 
 
-@pytest.fixture
-def root(tmp_path, monkeypatch):
-    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
-    return tmp_path / "datasets"
-
-
 def umaze_diverse(**kwargs):
     kwargs.setdefault("success_episodes", (0,))
     return rollout_dataset("D4RL/antmaze/umaze-diverse-v2", "AntMaze_UMaze-v4",

@@ -19,12 +19,6 @@ from preforl.suites import get_suite
 GOALS = 6  # tiny datasets: a few reached goals
 
 
-@pytest.fixture
-def root(tmp_path, monkeypatch):
-    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
-    return tmp_path / "datasets"
-
-
 def _teleport(env, xy):
     point = env.unwrapped.point_env
     point.set_state(np.asarray(xy, dtype=np.float64), np.zeros(2))

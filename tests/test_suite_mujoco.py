@@ -20,12 +20,6 @@ from tests.conftest import assert_matches_one_env_loop
 from tests.minari_fixtures import rollout_dataset
 
 
-@pytest.fixture
-def root(tmp_path, monkeypatch):
-    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
-    return tmp_path / "datasets"
-
-
 def hopper(kind="medium", seeds=range(4), **kwargs):
     return rollout_dataset(f"mujoco/hopper/{kind}-v0", "Hopper-v5", seeds=list(seeds),
                            info_keys=(), **kwargs)
