@@ -179,7 +179,11 @@ def parse_value(name: str, value: Any) -> Any:
 def at_least(minimum: float, kind: type = int) -> Callable[[str], Any]:
     """An argparse type for a command-line count: a ``kind`` number >= ``minimum``."""
     def parse(text: str) -> Any:
-        value = kind(text)  # a ValueError reads "invalid int value: 'x'"
+        try:
+            value = kind(text)
+        except ValueError:
+            noun = "a whole number" if kind is int else "a number"
+            raise argparse.ArgumentTypeError(f"must be {noun}, got {text!r}") from None
         if value < minimum:
             raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {text}")
         return value

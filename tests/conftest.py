@@ -17,6 +17,14 @@ from preforl.data.trajectories import Episode, TrajectoryDataset
 
 TOY_OBS, TOY_ACT = 6, 3
 ROOT = Path(__file__).resolve().parents[1]
+PROJECT_PACKAGES = ("preforl", "sweeps", "tracking")
+
+
+def project_records(caplog: pytest.LogCaptureFixture) -> list:
+    """The log records the project's own modules wrote: a test of what the project logs must not
+    hear a library's (MLflow's "Creating initial MLflow database tables...", at its own level, on
+    a logger that pytest 9's capture hears even though it does not propagate)."""
+    return [r for r in caplog.records if r.name.split(".")[0] in PROJECT_PACKAGES]
 
 
 def toy_expert(obs: np.ndarray) -> np.ndarray:

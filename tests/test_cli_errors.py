@@ -74,17 +74,20 @@ def test_negative_seed_is_refused():
         TrainConfig(seed=-1)
 
 
-@pytest.mark.parametrize("argv, fragment", [
-    ([*TRAIN, "--seed", "-1"], "argument --seed: must be >= 0, got -1"),
-    ([*TRAIN, "--threads", "0"], "argument --threads: must be >= 1, got 0"),
-    (["collect", "--suite", "maze2d", "--task", "umaze", "--episodes", "0"],
-     "argument --episodes: must be >= 1, got 0"),
-    (["evaluate", "--run", "runs/x", "--episodes", "-2"], "argument --episodes: must be >= 1"),
+@pytest.mark.parametrize("argv, option, fragment", [
+    ([*TRAIN, "--seed", "-1"], "--seed", "must be >= 0, got -1"),
+    ([*TRAIN, "--threads", "0"], "--threads", "must be >= 1, got 0"),
+    ([*TRAIN, "--threads", "two"], "--threads", "must be a whole number, got 'two'"),
+    (["collect", "--suite", "maze2d", "--task", "umaze", "--episodes", "0"], "--episodes",
+     "must be >= 1, got 0"),
+    (["evaluate", "--run", "runs/x", "--episodes", "-2"], "--episodes", "must be >= 1"),
 ])
-def test_bad_counts_are_refused_by_the_parser(argv, fragment, capsys):
+def test_bad_counts_are_refused_by_the_parser(argv, option, fragment, capsys):
+    """The message is the project's (argparse only puts the option before it)."""
     with pytest.raises(SystemExit) as exit_info:
         main(argv)
-    assert exit_info.value.code == 2 and fragment in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and option in err and fragment in err
 
 
 def test_unknown_set_name_lists_valid_names(capsys):

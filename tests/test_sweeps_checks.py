@@ -3,17 +3,19 @@ Ray starts, and the MLflow callback's resume and replay rules (no Ray). The swee
 Ray are in tests/test_sweeps.py."""
 
 import json
+import logging
 import os
 import subprocess
 import sys
 
 import pytest
 
+from preforl.catalog import SUITES
 from preforl.errors import ConfigError
 from preforl.suites import get_suite
 from sweeps.run import main
-from sweeps.space import expand_trials, parse_grids
-from tests.conftest import ROOT, sweep_runs
+from sweeps.space import ABLATIONS, expand_trials, parse_grids
+from tests.conftest import ROOT, project_records, sweep_runs
 
 
 # -- search spaces ----------------------------------------------------------------------------
@@ -135,7 +137,7 @@ def test_bad_input_fails_before_any_trial(argv, fragment, capsys, tmp_path):
 
 @pytest.mark.parametrize("option, value, fragment", [
     ("--cpus-per-trial", "0", "must be >= 1, got 0"), ("--eval-workers", "-1", "must be >= 0"),
-    ("--eval-workers", "x", "invalid int value: 'x'"), ("--num-cpus", "0", "must be >= 1"),
+    ("--eval-workers", "x", "must be a whole number, got 'x'"), ("--num-cpus", "0", "must be >= 1"),
     ("--gpus-per-trial", "-1", "must be >= 0"),
     ("--gpus-per-trial", "1.5", "must be at most 1 or a whole number"),
     ("--max-failures", "-2", "must be >= 0"), ("--eval-episodes", "0", "must be >= 1"),
@@ -144,16 +146,19 @@ def test_bad_resource_counts_fail_before_ray_starts(option, value, fragment, cap
     with pytest.raises(SystemExit) as exit_info:
         main(["--suite", "metaworld", option, value, "--storage", str(tmp_path / "ray")])
     assert exit_info.value.code == 2
-    assert f"argument {option}: {fragment}" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert option in err and fragment in err
     assert not (tmp_path / "ray").exists()
 
 
-@pytest.mark.parametrize("argv", [["--suite", "atari"], ["--suite", "metaworld", "--ablation", "x"]])
-def test_unknown_suite_or_ablation_lists_choices(argv, capsys):
+@pytest.mark.parametrize("argv, choices", [(["--suite", "atari"], SUITES),
+                                           (["--suite", "metaworld", "--ablation", "x"], ABLATIONS)])
+def test_unknown_suite_or_ablation_lists_choices(argv, choices, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(argv)
     assert exit_info.value.code == 2
-    assert "invalid choice" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert argv[-2] in err and repr(argv[-1]) in err and all(c in err for c in choices)
 
 
 def test_unreachable_ray_address(tmp_path):
@@ -232,10 +237,15 @@ def test_a_restored_sweeps_callbacks_log_where_the_resuming_command_says(tmp_pat
     assert restored_callback().tracking_uri == first.tracking_uri  # not restoring: its own
 
 
-def test_a_replayed_report_adds_no_metric_points(tmp_path, caplog):
+@pytest.mark.parametrize("mlflow_level", [logging.INFO, logging.WARNING])
+def test_a_replayed_report_adds_no_metric_points(tmp_path, caplog, monkeypatch, mlflow_level):
     """After a killed driver, a resumed trial reports steps its run already holds again (Tune's
-    state is older than the MLflow record): one point per metric and step stays."""
+    state is older than the MLflow record): one point per metric and step stays, and the project
+    warns only of a conflicting value, whether MLflow's own INFO lines (a fresh store's "Creating
+    initial MLflow database tables...") are on or off."""
     from sweeps.mlflow_callback import MlflowSweepCallback
+
+    monkeypatch.setattr(logging.getLogger("mlflow"), "level", mlflow_level)
 
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     spec = expand_trials(get_suite("metaworld"), tasks=["button-press"], algos=["bc"], seeds=1,
@@ -247,9 +257,11 @@ def test_a_replayed_report_adds_no_metric_points(tmp_path, caplog):
     replay = [*first, {"step": 15, "train/loss": 0.125}]
     resumed._log_result(FakeTrial(spec), {"history": replay}, timestamp=2000)
     resumed._log_result(FakeTrial(spec), {"history": replay}, timestamp=3000)  # and once more
-    assert not caplog.records
+    assert not project_records(caplog)
     resumed._log_result(FakeTrial(spec), {"history": [{"step": 15, "train/loss": 9.0}]}, 4000)
-    assert "train/loss = 9.0 at step 15 again, 0.125 the first time" in caplog.text
+    [conflict] = project_records(caplog)
+    assert conflict.levelno == logging.WARNING
+    assert "train/loss = 9.0 at step 15 again, 0.125 the first time" in conflict.getMessage()
     client, _, kids = sweep_runs(uri, "replay")
     history = {key: [(m.step, m.value) for m in client.get_metric_history(kids[0].info.run_id,
                                                                           key)]
