@@ -17,14 +17,16 @@ from preforl.data.seeds import SEED_BLOCK
 from preforl.degrade_checks import margin_check, n_neighbors_check, nprobe_check, sigma_check
 from preforl.errors import ConfigError
 
-__all__ = ["ENCODERS", "OBSERVATIONS", "OPERATORS", "POLICIES", "PRECISIONS", "TrainConfig",
-           "at_least", "field_help", "field_names", "parse_assignments", "parse_value"]
+__all__ = ["DATASET_SEED_WORD", "ENCODERS", "OBSERVATIONS", "OPERATORS", "POLICIES", "PRECISIONS",
+           "TrainConfig", "at_least", "field_help", "field_names", "parse_assignments",
+           "parse_value"]
 
 OPERATORS = ("action", "state", "action+state")
 POLICIES = ("fixed_var", "gaussian")
 PRECISIONS = ("fp32", "bf16", "auto")
 OBSERVATIONS = ("state", "image")
 ENCODERS = ("conv", "resnet50")
+DATASET_SEED_WORD = "seed"  # dataset_seed=seed: each training seed's own dataset
 
 
 def _doc(text: str, default: Any) -> Any:
@@ -42,7 +44,9 @@ class TrainConfig:
                         "fresh negatives every batch", math.inf)
     alpha: float = _doc("temperature α of A = α log π (eq. 2)", 0.1)
     gamma: float = _doc("discount γ inside a segment", 1.0)
-    batch_size: int = _doc("preferred segments per gradient step", 64)
+    batch_size: int = _doc("preferred segments per gradient step (algo=bc with k=1, window=1: "
+                           "a conventional transition-batch BC, batch_size transitions a step)",
+                           64)
     steps: int = _doc("gradient steps", 15000)
     lr: float = _doc("Adam learning rate", 3e-4)
     hidden: tuple[int, ...] = _doc("MLP hidden sizes, e.g. 1024,1024,1024", (1024, 1024, 1024))
@@ -58,10 +62,17 @@ class TrainConfig:
                               "batch in one pass); fewer bound the encoder's memory, with "
                               "batch-norm statistics per chunk (see preforl.trainer)", 0)
     bc_coeff: float = _doc("weight of an added BC term (CPL's cpl_bc variant; 0 = off)", 0.0)
+    bc_steps: int = _doc("gradient steps of BC alone before the contrastive loss (CPL's BC "
+                         "pretraining; 0 = off; counted within `steps`; algo=bc: ignored, "
+                         "BC throughout)", 0)
     n_neighbors: int = _doc("neighbours searched by the state degrader", 10)
     nprobe: int = _doc("IVF lists probed by the state degrader", 10)
     margin: float = _doc("state degrader: neighbour score must be <= s - margin·|s|", 0.1)
     seed: int = _doc("training seed (evaluation seeds are derived, disjoint from the data's)", 0)
+    dataset_seed: int | str = _doc("generated suites (metaworld, maze2d): the base seed of the "
+                                   "demonstration set; `seed` = the training seed's own (a new "
+                                   "dataset per seed, so the spread over seeds includes the "
+                                   "data's)", 0)
     eval_episodes: int = _doc("evaluation episodes per evaluation", 50)
     eval_every: int = _doc("gradient steps between evaluations (0 = only at the end)", 0)
     log_every: int = _doc("gradient steps between train-metric logs", 100)
@@ -97,12 +108,18 @@ class TrainConfig:
             (self.encoder_chunk >= 0,
              f"encoder_chunk must be >= 0 (0 = no chunks), got {self.encoder_chunk}"),
             (self.bc_coeff >= 0, f"bc_coeff must be >= 0, got {self.bc_coeff}"),
+            (0 <= self.bc_steps <= self.steps,
+             f"bc_steps must be in [0, steps] (steps={self.steps}), got {self.bc_steps}"),
             n_neighbors_check(self.n_neighbors),
             nprobe_check(self.nprobe),
             margin_check(self.margin),
             (0 <= self.eval_episodes <= SEED_BLOCK,
              f"eval_episodes must be in [0, {SEED_BLOCK}], got {self.eval_episodes}"),
             (self.seed >= 0, f"seed must be >= 0, got {self.seed}"),
+            (self.dataset_seed == DATASET_SEED_WORD or (type(self.dataset_seed) is int
+                                                        and self.dataset_seed >= 0),
+             f"dataset_seed must be an integer >= 0 or the word {DATASET_SEED_WORD!r} (the "
+             f"training seed's own dataset), got {self.dataset_seed!r}"),
             (self.eval_every >= 0, f"eval_every must be >= 0, got {self.eval_every}"),
             (self.log_every >= 1, f"log_every must be >= 1, got {self.log_every}"),
             (self.checkpoint_every >= 0,
@@ -117,6 +134,12 @@ class TrainConfig:
         from preforl.algorithms import get_algorithm
 
         get_algorithm(self.algo)
+
+    @property
+    def data_seed(self) -> int:
+        """The base seed of the generated dataset this run trains on (``dataset_seed``
+        resolved)."""
+        return self.seed if self.dataset_seed == DATASET_SEED_WORD else int(self.dataset_seed)
 
     @property
     def operator_list(self) -> tuple[str, ...]:
@@ -162,6 +185,9 @@ def parse_value(name: str, value: Any) -> Any:
             return tuple(int(h) for h in value.split(",") if h.strip())
         if name == "ratio":
             return math.inf if value.strip().lower() in ("inf", "infinity") else float(value)
+        if name == "dataset_seed":  # an integer or a word: __post_init__ says which words
+            text = value.strip()
+            return int(text) if text.lstrip("-").isdigit() else text
         if isinstance(default, bool):
             flag = value.strip().lower()
             if flag not in ("1", "true", "yes", "0", "false", "no"):

@@ -49,16 +49,17 @@ def prepare_output_dir(out: str | Path) -> Path:
 
 
 def load_dataset(suite: Suite, task: str, *, collect_missing: bool = True,
-                 algo: str | None = None, obs: str = "state") -> TrajectoryDataset:
-    """The task's dataset; a generated suite's dataset is generated (and cached) if missing.
-    An ``algo`` that contrasts failures gets the suite's ``failures_dataset`` where it has one
-    (e.g. relabelled failures); ``obs="image"`` the suite's image dataset."""
+                 algo: str | None = None, obs: str = "state", seed: int = 0) -> TrajectoryDataset:
+    """The task's dataset, a generated suite's the one collected with base seed ``seed``
+    (``TrainConfig.data_seed``), generated (and cached) if missing. An ``algo`` that contrasts
+    failures gets the suite's ``failures_dataset`` where it has one (e.g. relabelled
+    failures); ``obs="image"`` the suite's image dataset."""
     suite = suite.for_obs(obs)
     if suite.collect is not None and collect_missing:
-        suite.collect(task)  # returns at once when the dataset is cached
+        suite.collect(task, seed=seed)  # returns at once when the dataset is cached
     if algo is not None and get_algorithm(algo).needs_failures and suite.failures_dataset:
-        return suite.failures_dataset(task)
-    return suite.load_dataset(task)
+        return suite.failures_dataset(task, seed)
+    return suite.load_dataset(task, seed)
 
 
 def evaluator(suite: Suite, task: str, config: TrainConfig, executor: Executor | None = None,
@@ -93,6 +94,7 @@ def train_run(
     """Trains (resuming from ``out/checkpoint.pt`` if there is one), evaluates, writes and
     returns ``result.json``'s content."""
     suite.check_task(task)
+    suite.check_dataset_seed(config)
     device = resolve_device(device)  # a missing GPU fails before any data is made
     out = prepare_output_dir(out)
     finished = out / RESULT
@@ -103,7 +105,8 @@ def train_run(
     checkpoint = out / CHECKPOINT_NAME
     resume_step: int | None = None
     started = time.perf_counter()
-    dataset = dataset or load_dataset(suite, task, algo=config.algo, obs=config.obs)
+    dataset = dataset or load_dataset(suite, task, algo=config.algo, obs=config.obs,
+                                      seed=config.data_seed)
     trainer = Trainer.create(config, dataset, device=device)
     if checkpoint.exists():
         state = read_checkpoint(checkpoint)  # refuses pickled objects, with its own message

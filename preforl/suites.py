@@ -21,6 +21,7 @@ from preforl.catalog import PROFILES, SUITES, SuiteSpec, get_spec
 from preforl.config import TrainConfig
 from preforl.data import seeds
 from preforl.data.trajectories import TrajectoryDataset
+from preforl.errors import ConfigError
 from preforl.evaluate import EpisodeRecord
 from preforl.scoring import goals_score, success_score
 
@@ -29,13 +30,18 @@ __all__ = ["LOADED", "PROFILES", "SUITES", "Suite", "get_suite"]
 
 @dataclass(frozen=True, kw_only=True)
 class Suite(SuiteSpec):
-    load_dataset: Callable[[str], TrajectoryDataset]
+    # (task, base seed) -> the dataset; a suite of published datasets has one per task, so its
+    # base seed is 0 (``check_dataset_seed``)
+    load_dataset: Callable[[str, int], TrajectoryDataset]
     env_factory: Callable[[str], Callable[[], gym.Env]]  # task -> picklable env constructor
     score: Callable[[str, Sequence[EpisodeRecord]], dict[str, float]]  # (task, episodes)
     collect: Callable[..., str] | None = None  # generates the dataset (generated suites only)
+    # (task, base seed) -> the id of the dataset ``collect(task, seed=...)`` makes, without
+    # making it (generated suites only)
+    dataset_id: Callable[[str, int], str] | None = None
     # the dataset of an algorithm that contrasts failures (CPL), where load_dataset's has too
-    # few (maze2d: relabelled failures, D-)
-    failures_dataset: Callable[[str], TrajectoryDataset] | None = None
+    # few (maze2d: relabelled failures, D-), by (task, base seed)
+    failures_dataset: Callable[[str, int], TrajectoryDataset] | None = None
     image: Suite | None = None  # the same suite on rendered images (obs=image), if it has one
     # the published Minari datasets a task reads (suites without ``collect``)
     published_ids: Callable[[str], Sequence[str]] | None = None
@@ -69,9 +75,27 @@ class Suite(SuiteSpec):
         """The profile's hyperparameters with ``values`` (typed or strings) on top; with
         ``obs=image`` the image variant's profile."""
         obs = str(values.get("obs", "state")).strip()
-        return TrainConfig.from_values({**self.profile_values(profile, obs), **values})
+        config = TrainConfig.from_values({**self.profile_values(profile, obs), **values})
+        self.check_dataset_seed(config)
+        return config
+
+    def check_dataset_seed(self, config: TrainConfig) -> None:
+        """Refuses a ``dataset_seed`` other than 0 where the datasets are published: there is
+        one per task, so no other base seed to collect with."""
+        if config.dataset_seed != 0 and self.collect is None:
+            raise ConfigError(
+                f"dataset_seed={config.dataset_seed} is for generated suites only (metaworld, "
+                f"metaworld-full-demos, maze2d); suite {self.name} reads published datasets, "
+                f"one per task: drop dataset_seed")
+        if config.data_seed >= DATA_SEEDS:  # a demonstration's seeds stay below evaluation's
+            raise ConfigError(
+                f"dataset_seed={config.dataset_seed} asks for base seed {config.data_seed}; "
+                f"generated datasets take base seeds 0-{DATA_SEEDS - 1} (their reset seeds stay "
+                f"below the evaluation seeds'): pick a smaller one, or seeds below "
+                f"{DATA_SEEDS} with dataset_seed=seed")
 
 
+DATA_SEEDS = seeds.EVAL_SEED_BASE // seeds.SEED_BLOCK  # base seeds a generated dataset can take
 LOADED: dict[str, Suite] = {}  # the suites built so far in this process, by name
 
 
@@ -92,18 +116,20 @@ def _metaworld(spec: SuiteSpec) -> Suite:
 
     state = Suite(
         **_spec_fields(spec),
-        load_dataset=lambda task: metaworld.load(task),
+        load_dataset=lambda task, seed: metaworld.load(task, seed=seed),
         env_factory=lambda task: functools.partial(metaworld.make_env, task),
         score=lambda task, records: success_score(records),
         collect=metaworld.collect,
+        dataset_id=lambda task, seed: metaworld.dataset_id(task, seed=seed),
     )
     assert spec.image_profiles is not None
     return dataclasses.replace(state, image=dataclasses.replace(
         state,
         profiles=spec.image_profiles,
-        load_dataset=lambda task: metaworld.load(task, obs="image"),
+        load_dataset=lambda task, seed: metaworld.load(task, seed=seed, obs="image"),
         env_factory=lambda task: functools.partial(metaworld.make_env, task, obs="image"),
         collect=functools.partial(metaworld.collect, obs="image"),
+        dataset_id=lambda task, seed: metaworld.dataset_id(task, seed=seed, obs="image"),
     ))
 
 
@@ -113,10 +139,11 @@ def _metaworld_full_demos(spec: SuiteSpec) -> Suite:
     full = metaworld.MAX_EPISODE_STEPS  # hold for the rest of the episode after success
     return Suite(
         **_spec_fields(spec),
-        load_dataset=lambda task: metaworld.load(task, hold_steps=full),
+        load_dataset=lambda task, seed: metaworld.load(task, seed=seed, hold_steps=full),
         env_factory=lambda task: functools.partial(metaworld.make_env, task),
         score=lambda task, records: success_score(records),
         collect=functools.partial(metaworld.collect, hold_steps=full),
+        dataset_id=lambda task, seed: metaworld.dataset_id(task, seed=seed, hold_steps=full),
     )
 
 
@@ -125,11 +152,14 @@ def _maze2d(spec: SuiteSpec) -> Suite:
 
     return Suite(
         **_spec_fields(spec),
-        load_dataset=lambda task: maze2d.load(task),
+        load_dataset=lambda task, seed: maze2d.load(task, seed=seed),
         env_factory=lambda task: functools.partial(maze2d.make_eval_env, task),
         score=lambda task, records: goals_score(records),
         collect=maze2d.collect,
-        failures_dataset=lambda task: maze2d.load_relabelled(task),
+        dataset_id=lambda task, seed: maze2d.dataset_id(task, seed=seed),
+        # the relabelled trajectories are part of the data: drawn with the same base seed
+        failures_dataset=lambda task, seed: maze2d.load_relabelled(task, seed=seed,
+                                                                   relabel_seed=seed),
     )
 
 
@@ -138,7 +168,7 @@ def _adroit(spec: SuiteSpec) -> Suite:
 
     return Suite(
         **_spec_fields(spec),
-        load_dataset=lambda task: adroit.load(task),
+        load_dataset=lambda task, seed: adroit.load(task),
         env_factory=lambda task: adroit.env_factory(task),
         score=adroit.score,
         published_ids=lambda task: [adroit.dataset_id(task)],
@@ -151,7 +181,7 @@ def _sparse_mujoco(spec: SuiteSpec) -> Suite:
 
     return Suite(
         **_spec_fields(spec),
-        load_dataset=lambda task: mujoco.load(task),
+        load_dataset=lambda task, seed: mujoco.load(task),
         env_factory=lambda task: mujoco.env_factory(task),
         score=mujoco.score,
         published_ids=mujoco.published_ids,
@@ -164,7 +194,7 @@ def _antmaze(spec: SuiteSpec) -> Suite:
 
     return Suite(
         **_spec_fields(spec),
-        load_dataset=lambda task: antmaze.load(task),
+        load_dataset=lambda task, seed: antmaze.load(task),
         env_factory=lambda task: antmaze.env_factory(task),
         score=lambda task, records: success_score(records),
         published_ids=lambda task: [antmaze.dataset_id(task)],

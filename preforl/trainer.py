@@ -1,8 +1,9 @@
 """One training run: config + dataset -> fitted policy, metrics and checkpoints.
 
 The loop of Algorithm 1: sample pairs, one policy pass, the algorithm's loss (``preforl.algorithms``:
-PREFORL, CPL, BC), one Adam step. The trainer knows nothing of Ray or MLflow: it writes to a
-``Logger`` and calls an optional ``evaluate(policy) -> metrics``.
+PREFORL, CPL, BC; the BC loss alone in the first ``bc_steps``, CPL's BC pretraining), one Adam
+step. The trainer knows nothing of Ray or MLflow: it writes to a ``Logger`` and calls an
+optional ``evaluate(policy) -> metrics``.
 
 A checkpoint holds the policy, the optimizer, the step and every RNG state, so a run stopped
 at step N and resumed reproduces the uninterrupted run exactly (bit for bit on CPU in fp32).
@@ -108,6 +109,8 @@ class Trainer:
     def train_step(self) -> dict[str, torch.Tensor]:
         """Samples a batch, takes one optimizer step, returns detached train metrics."""
         batch = self.sampler.sample(self.generator, self.noise)
+        if 0 < self.config.bc_steps == self.step:  # the contrastive loss's first step
+            self.optimizer.state.clear()  # a fresh Adam, as CPL's code starts one here
         self.optimizer.zero_grad(set_to_none=True)
         chunk = self.config.encoder_chunk
         frames = batch.policy_inputs if self.policy.encoder is not None and chunk else None
@@ -180,8 +183,13 @@ class Trainer:
         terms = StepTerms(logp_pos=logp_pos, s_pos=s_pos, s_neg=s_neg, logits=logits,
                           mask=batch.mask, pos_mean=pos_mean, pos_log_std=pos_log_std,
                           actions=batch.actions)
-        loss = self.algorithm.loss(terms, cfg)
-        return loss, self.algorithm.metrics(terms, loss)
+        # CPL's BC pretraining: the step counter (restored on resume) decides the phase, and
+        # the BC loss is the one algo=bc minimises, under the same policy form.
+        bc_phase = self.step < cfg.bc_steps
+        loss = terms.bc_loss if bc_phase else self.algorithm.loss(terms, cfg)
+        metrics = self.algorithm.metrics(terms, loss)
+        metrics["train/bc_phase"] = torch.tensor(float(bc_phase))
+        return loss, metrics
 
     def _autocast(self) -> Any:
         if self.config.precision == "bf16":

@@ -48,7 +48,7 @@ def member_file(index: int) -> str:
 class Member:
     spec: TrialSpec
     trainer: Trainer
-    dataset: TrajectoryDataset  # shared by the members of one task
+    dataset: TrajectoryDataset  # shared by the members of one task and base seed
     evaluate: Callable[[MLPPolicy], dict[str, float]] | None
     rng: dict[str, Any]  # the global RNG state it left off with
 
@@ -62,15 +62,15 @@ class GroupRun:
         from sweeps.trainable import HistoryLogger
 
         self.members: list[Member] = []
-        self.datasets: dict[tuple[str, str, str], TrajectoryDataset] = {}
+        self.datasets: dict[tuple[str, str, str, int], TrajectoryDataset] = {}
         saved = rng_state()
         for spec in specs:
             suite = get_suite(spec.suite)
             config = spec.config(suite)
-            where = (spec.task, config.algo, config.obs)
-            if where not in self.datasets:  # one dataset per task, shared by its seeds
+            where = (spec.task, config.algo, config.obs, config.data_seed)
+            if where not in self.datasets:  # one per task and base seed: shared by the seeds
                 self.datasets[where] = load_dataset(suite, spec.task, algo=config.algo,
-                                                    obs=config.obs)
+                                                    obs=config.obs, seed=config.data_seed)
             trainer = Trainer.create(config, self.datasets[where], logger=HistoryLogger(),
                                      device=device)
             evaluate = None

@@ -1,6 +1,8 @@
 """What a sweep checks before Ray starts a trial, each failure one message naming the fix:
 the datasets its trials read are on disk, its folders can be written, the tracking store
-answers, and the Ray cluster it names is reachable (then joined, or a local Ray started)."""
+answers, and the Ray cluster it names is reachable (then joined, or a local Ray started).
+Generated datasets are not made here: each trial makes (or reads from the cache) the one it
+needs on the node it runs on; ``generated_datasets`` lists them for ``--dry-run``."""
 
 from __future__ import annotations
 
@@ -13,10 +15,11 @@ from pathlib import Path
 from preforl.data.minari_store import datasets_root
 from preforl.errors import DatasetError, PreforlError
 from preforl.suites import Suite
+from sweeps.space import TrialSpec
 from tracking.mlflow_logger import DEFAULT_TRACKING_URI, make_client
 
-__all__ = ["check_datasets", "check_reachable", "checked_tracking_uri", "ray_address",
-           "start_ray", "tracking_uri_of", "writable_folder"]
+__all__ = ["check_datasets", "check_reachable", "checked_tracking_uri", "generated_datasets",
+           "ray_address", "start_ray", "tracking_uri_of", "writable_folder"]
 
 
 def ray_address(args: argparse.Namespace) -> str | None:
@@ -48,6 +51,20 @@ def check_datasets(sweeps: Iterable[tuple[Suite, list[str]]]) -> None:
             f"{len(missing)} Minari dataset(s) of this sweep are not on disk (datasets folder "
             f"{datasets_root()}, set by MINARI_DATASETS_PATH): {', '.join(missing)}. Fetch "
             f"them with: {commands}")
+
+
+def generated_datasets(sweeps: Iterable[tuple[Suite, list[TrialSpec]]]) -> list[str]:
+    """The ids of the generated datasets the sweeps' trials read, in trial order: one per task
+    (and observations) with ``dataset_seed`` fixed, one per task and seed with
+    ``dataset_seed=seed``. Published datasets are ``check_datasets``'s."""
+    ids: dict[str, None] = {}
+    for suite, trials in sweeps:
+        for trial in trials:
+            config = trial.config(suite)
+            dataset_id = suite.for_obs(config.obs).dataset_id
+            if dataset_id is not None:
+                ids[dataset_id(trial.task, config.data_seed)] = None
+    return list(ids)
 
 
 def writable_folder(path: str | Path, option: str) -> Path:

@@ -34,6 +34,7 @@ from sweeps.outcome import INTERRUPTED, sweep_exit_code  # noqa: E402
 from sweeps.preflight import (  # noqa: E402
     check_datasets,
     checked_tracking_uri,
+    generated_datasets,
     ray_address,
     start_ray,
     tracking_uri_of,
@@ -256,8 +257,9 @@ def _left_to_run(plans: list[SweepPlan], finished: list[str], archive: CampaignA
 
 def _dry_run(args: argparse.Namespace, plans: list[SweepPlan], campaign: str | None = None
              ) -> int:
-    """Prints the trials, their count and an estimated wall time on this machine; starts no
-    Ray and no trial."""
+    """Prints the trials, their count, the generated datasets not made yet and an estimated
+    wall time on this machine; starts no Ray and no trial."""
+    from preforl.data.minari_store import dataset_exists, datasets_root
     from sweeps.estimate import estimate_plans
 
     estimate = estimate_plans(plans, cpus_per_trial=args.cpus_per_trial,
@@ -269,6 +271,13 @@ def _dry_run(args: argparse.Namespace, plans: list[SweepPlan], campaign: str | N
             print(f"  {trial.key}")
     total = sum(len(plan.trials) for plan in plans)
     print(f"{campaign or 'sweep'}: {total} trials")
+    datasets = generated_datasets((plan.suite, plan.trials) for plan in plans)
+    if datasets:  # what the trials make on first use (the estimate leaves their time out)
+        missing = [did for did in datasets if not dataset_exists(did)]
+        print(f"generated datasets: {len(datasets)}, {len(missing)} of them not in "
+              f"{datasets_root()} yet (each made by the first trial that reads it)")
+        for did in missing:
+            print(f"  {did}")
     print(estimate.summary())
     return 0
 

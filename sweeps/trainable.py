@@ -74,7 +74,8 @@ def train_trial(trial: dict[str, Any]) -> None:
     torch.set_num_threads(max(1, int(trial["cpus"]) + eval_workers))
     suite = get_suite(spec.suite)
     config = spec.config(suite)
-    dataset = load_dataset(suite, spec.task, algo=config.algo, obs=config.obs)  # on the training node
+    dataset = load_dataset(suite, spec.task, algo=config.algo, obs=config.obs,  # on the training node
+                           seed=config.data_seed)
     trainer = Trainer.create(config, dataset, logger=HistoryLogger())
     checkpoint = tune.get_checkpoint()
     if checkpoint:

@@ -109,7 +109,7 @@ def test_unwritable_output_directory(capsys, tmp_path):
 
 
 def _suite_with_data(monkeypatch, episodes):
-    dataset = lambda task: TrajectoryDataset.from_episodes(  # noqa: E731
+    dataset = lambda task, seed: TrajectoryDataset.from_episodes(  # noqa: E731
         episodes, -np.ones(2), np.ones(2), "test/bad-v0")
     patched = dataclasses.replace(suites.get_suite("metaworld"), load_dataset=dataset, collect=None)
     monkeypatch.setitem(suites.LOADED, "metaworld", patched)
@@ -140,7 +140,7 @@ def test_command_line_exit_has_no_traceback():
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a CUDA GPU")
 def test_missing_gpu_fails_before_any_data_is_made(capsys, monkeypatch, tmp_path):
-    def no_data(task):
+    def no_data(task, seed):
         raise AssertionError("a dataset was loaded")
 
     patched = dataclasses.replace(suites.get_suite("metaworld"), load_dataset=no_data, collect=None)
