@@ -59,6 +59,10 @@ class SuiteSpec:
     # a process's first evaluation (benchmarks/evaluate.py; docs/benchmarks.md has the
     # measured choice).
     eval_envs: int = 10
+    # The range eval/score cannot leave, (low, high), None for an open end: a success rate's
+    # (0, 100), goals per episode's floor 0; a claim's verdict needs runs away from a bound
+    # (tracking.inference.verdicts)
+    score_bounds: tuple[float | None, float | None] = (None, None)
 
     def profile_values(self, profile: str, obs: str = "state") -> Mapping[str, Any]:
         """The hyperparameters ``profile`` gives a run with ``obs`` observations (the image
@@ -147,7 +151,7 @@ SUITES: dict[str, SuiteSpec] = {spec.name: spec for spec in (
         score_label="success rate (%)",
         profiles={"paper": _METAWORLD_PAPER, "quick": _METAWORLD_QUICK},
         image_profiles={"paper": _METAWORLD_IMAGE_PAPER, "quick": _METAWORLD_IMAGE_QUICK},
-        stop_on_success=True,
+        stop_on_success=True, score_bounds=(0.0, 100.0),
     ),
     # A reading of the gap to the paper, not one of its benchmarks: the same tasks and profiles,
     # with demonstrations that run the scripted policy for the whole episode (500 steps)
@@ -156,7 +160,7 @@ SUITES: dict[str, SuiteSpec] = {spec.name: spec for spec in (
         name="metaworld-full-demos", tasks=METAWORLD_TASKS,
         headline="success % (success at any step)", score_label="success rate (%)",
         profiles={"paper": _METAWORLD_PAPER, "quick": _METAWORLD_QUICK},
-        stop_on_success=True,
+        stop_on_success=True, score_bounds=(0.0, 100.0),
     ),
     SuiteSpec(
         name="maze2d", tasks=MAZE2D_TASKS,
@@ -164,6 +168,7 @@ SUITES: dict[str, SuiteSpec] = {spec.name: spec for spec in (
                  "fixed start)",
         score_label="goals per episode",
         profiles={"paper": _MAZE2D_PAPER, "quick": _MAZE2D_QUICK}, eval_envs=25,
+        score_bounds=(0.0, None),
     ),
     SuiteSpec(
         name="adroit", tasks=ADROIT_TASKS,
@@ -176,12 +181,13 @@ SUITES: dict[str, SuiteSpec] = {spec.name: spec for spec in (
         headline="success % (episode return above the dataset's 75th-percentile return)",
         score_label="success rate (%)",
         profiles={"paper": _SPARSE_MUJOCO_PAPER, "quick": _SPARSE_MUJOCO_QUICK}, eval_envs=50,
+        score_bounds=(0.0, 100.0),
     ),
     SuiteSpec(
         name="antmaze", tasks=ANTMAZE_TASKS, headline="success % (goal reached at any step)",
         score_label="success rate (%)",
         profiles={"paper": _ANTMAZE_PAPER, "quick": _ANTMAZE_QUICK}, stop_on_success=True,
-        eval_envs=50,
+        eval_envs=50, score_bounds=(0.0, 100.0),
     ),
 )}
 

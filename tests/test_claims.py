@@ -1,24 +1,24 @@
-"""The claims' verdict rule on score sets with known answers, and the report's Claims section."""
+"""The claims' verdict rule on score sets with known answers, and the report's Claims section.
+The statistics under it (paired intervals, power, Holm, coverage) are in tests/test_inference.py."""
 
 import csv
+import dataclasses
 import math
 
 import numpy as np
 import pytest
+from scipy.stats import nct
 from scipy.stats import t as student_t
 
 from tests.test_report import Store
-from tracking.claims import build_claims, load_claims
-from tracking.profiles import iqm_curve, performance_profile
+from tracking.inference.claims import load_claims
+from tracking.inference.effects import welch_difference
+from tracking.inference.profiles import iqm_curve, performance_profile
+from tracking.inference.render import verdict_text
+from tracking.inference.rows import build_claims
+from tracking.inference.verdicts import equivalence, superiority
 from tracking.report import build_report
 from tracking.results import RunResult
-from tracking.verdicts import (
-    bootstrap_effect,
-    equivalence,
-    seeds_needed,
-    superiority,
-    welch_difference,
-)
 
 
 def exactly(mean: float, std: float, n: int) -> np.ndarray:
@@ -54,59 +54,50 @@ def test_equal_within_the_margin_is_equivalent_and_far_apart_is_not():
     assert equivalence(welch_difference(default, far), margin=5).outcome == "not reproduced"
 
 
-def test_wide_spread_is_inconclusive_with_the_seeds_that_would_decide_it():
+def test_wide_spread_is_inconclusive_with_the_seeds_for_80_percent_power():
     # means 20 and 10, both sample variances 200, 2 seeds each: d = 10, interval 10 ± 60.8
     effect = welch_difference([10.0, 30.0], [0.0, 20.0])
     verdict = superiority(effect)
     assert verdict.outcome == "inconclusive"
-    # by hand: the smallest n with t(0.975, 2n - 2) * sqrt((200 + 200) / n) < 10
-    width = [student_t.ppf(0.975, 2 * n - 2) * math.sqrt(400 / n) for n in (16, 17)]
-    assert width[0] >= 10 > width[1]
-    assert (verdict.seeds_needed, verdict.more_seeds) == (17, 15)
-    assert "about 15 more seeds per setting would decide it (17 in all)" in verdict.why
-    # and 17 seeds at that spread do decide it
-    decided = welch_difference(exactly(20, math.sqrt(200), 17), exactly(10, math.sqrt(200), 17))
-    assert superiority(decided).outcome == "reproduced"
-    assert superiority(welch_difference(exactly(20, math.sqrt(200), 16),
-                                        exactly(10, math.sqrt(200), 16))).outcome == "inconclusive"
+
+    def power(n):  # by hand: Welch's df at equal variances is 2n - 2
+        df, shift = 2 * n - 2, 10 / math.sqrt(400 / n)
+        critical = student_t.ppf(0.975, df)
+        return nct.sf(critical, df, shift) + nct.cdf(-critical, df, shift)
+
+    n = verdict.seeds_needed
+    assert power(n - 1) < 0.8 <= power(n)
+    assert verdict.more_seeds == n - 2
+    assert f"about {n - 2} more seeds per setting would decide it with 80% power ({n} in all)" \
+        in verdict.why
+    # twice the seeds the interval needs to clear 0 at the observed effect (about 50% power)
+    assert 30 <= n <= 36
 
 
 def test_equivalence_seeds_needed_measure_to_the_margin():
-    # effect 1, margin 5: the interval must shrink below the distance 4 to the margin
+    # effect 1, margin 5: the distance to the margin is 4
     a, b = exactly(101, 4, 3), exactly(100, 4, 3)
     verdict = equivalence(welch_difference(a, b), margin=5)
     assert verdict.outcome == "inconclusive"
     n = verdict.seeds_needed
     assert n is not None and n > 3
-    for seeds, inside in ((n - 1, False), (n, True)):
-        effect = welch_difference(exactly(101, 4, seeds), exactly(100, 4, seeds))
-        assert (equivalence(effect, margin=5).outcome == "reproduced") is inside
+    # at n seeds and the observed spread, data exactly at the observed effect is decided
+    effect = welch_difference(exactly(101, 4, n), exactly(100, 4, n))
+    assert equivalence(effect, margin=5).outcome == "reproduced"
 
 
 def test_too_few_seeds_is_inconclusive():
     one = welch_difference([90.0], [10.0, 12.0])  # a single seed: no spread, no interval
     verdict = superiority(one)
     assert verdict.outcome == "inconclusive" and verdict.seeds_needed is None
-    assert "too few seeds: 1 per setting" in verdict.why
-    # an aggregate needs 3 seeds a task: a clear 2-seed interval still decides nothing
-    effect = bootstrap_effect(30.0, 25.0, 35.0, seeds=2)
-    verdict = superiority(effect)
-    assert verdict.outcome == "inconclusive" and verdict.seeds_needed == 3
-    assert verdict.why.startswith("too few seeds; about 1 more seed per setting")
+    assert "too few seeds or tasks for an interval: 1 seed per setting" in verdict.why
 
 
-def test_bootstrap_seeds_needed_by_hand_and_the_boundary():
-    # half-width 4 at 4 seeds; it must fall below |2 - 0| = 2: 4 sqrt(4 / n) < 2, n > 16
-    effect = bootstrap_effect(2.0, -2.0, 6.0, seeds=4)
-    assert seeds_needed(effect, 2.0) == 17
-    assert superiority(effect).seeds_needed == 17
+def test_an_effect_on_the_boundary_has_no_seed_count():
     on_the_line = welch_difference([1.0, 3.0], [1.0, 3.0])
     verdict = superiority(on_the_line)
     assert verdict.outcome == "inconclusive" and verdict.seeds_needed is None
     assert "sits on the boundary" in verdict.why
-    # probability of improvement: threshold 0.5
-    assert superiority(bootstrap_effect(0.9, 0.7, 1.0, seeds=5), 0.5).outcome == "reproduced"
-    assert superiority(bootstrap_effect(0.3, 0.1, 0.5, seeds=5), 0.5).outcome == "not reproduced"
 
 
 def test_claims_data_covers_the_brief():
@@ -132,7 +123,7 @@ def test_runs_in_different_settings_are_never_pooled():
     runs += [run("hammer", "bc", s, 50.0 + s) for s in range(3)]
     runs += [run("hammer", "bc", s, 95.0 + s, policy="gaussian") for s in range(3)]
     (claim,) = [c for c in load_claims() if c.id == "bc-metaworld"]
-    claims = build_claims(runs, [claim], reps=200)
+    claims = build_claims(runs, [claim])
     (contrast,) = claims.contrasts  # the Gaussian BC has no PREFORL in its setting
     assert [r.score for r in contrast.b["hammer"]] == [50.0, 51.0, 52.0]
     assert {row.outcome for row in claims.rows} == {"reproduced"}
@@ -140,7 +131,7 @@ def test_runs_in_different_settings_are_never_pooled():
     # a variant of the claim's suite is its own setting, flagged; the paper's effect still shown
     runs += [run("hammer", algo, s, score + s, suite="metaworld-full-demos")
              for s in range(3) for algo, score in (("preforl", 60.0), ("bc", 70.0))]
-    claims = build_claims(runs, [claim], reps=200)
+    claims = build_claims(runs, [claim])
     assert [c.setting.suite for c in claims.contrasts] == ["metaworld", "metaworld-full-demos"]
     (full,) = [r for r in claims.rows if r.setting.startswith("metaworld-full-demos")]
     assert full.outcome == "not reproduced" and full.paper_effect == pytest.approx(5.4)
@@ -157,7 +148,7 @@ def test_a_compound_claim_compares_a_pair_that_differs_in_two_params():
     (claim,) = [c for c in load_claims() if c.id == "bc-metaworld-gaussian"]
     assert claim.names == ("algo", "policy") and claim.parts("bc+gaussian") == {
         "algo": "bc", "policy": "gaussian"}
-    claims = build_claims(runs, [claim], reps=200)
+    claims = build_claims(runs, [claim])
     (contrast,) = claims.contrasts
     assert [r.score for r in contrast.a["hammer"]] == [90.0, 91.0, 92.0]
     assert [r.score for r in contrast.b["hammer"]] == [50.0, 51.0, 52.0]
@@ -165,26 +156,71 @@ def test_a_compound_claim_compares_a_pair_that_differs_in_two_params():
     assert row.comparison == "PREFORL (policy=fixed_var) vs BC (policy=gaussian)"
     assert row.outcome == "reproduced" and row.effect.point == pytest.approx(40.0)
     assert row.paper_effect == pytest.approx(98.7 - 93.3)  # the paper's own PREFORL - BC
-    assert "no runs of both" in build_claims(runs[:6], [claim], reps=200).rows[0].setting
+    assert "no runs of both" in build_claims(runs[:6], [claim]).rows[0].setting
 
 
-def test_runs_that_all_score_the_same_make_a_vacuous_verdict():
-    """door-open at 100 for every ratio and seed: equivalence holds and says nothing."""
+def test_runs_at_the_ceiling_get_no_verdict_and_the_rest_are_judged():
+    """door-open and button-press at 100 for every ratio and seed: equivalence there would say
+    nothing, so those rows get no verdict; soccer and the aggregate are judged."""
     (claim,) = [c for c in load_claims() if c.id == "ratio"]
     runs = [run(task, "preforl", s, 100.0, ablation="ratio", ratio=r)
             for task in ("door-open", "button-press") for s in range(3)
             for r in ("1", "inf")]
     runs += [run("soccer", "preforl", s, 60.0 + s + (r == "1"), ablation="ratio", ratio=r)
              for s in range(3) for r in ("1", "inf")]
-    rows = build_claims(runs, [claim], reps=200).rows
+    rows = build_claims(runs, [claim]).rows
     by_scope = {row.scope: row for row in rows}
-    assert by_scope["door-open"].outcome == "reproduced"
-    assert by_scope["door-open"].vacuous == ("vacuous: every run of both sides scored 100, so "
-                                             "these runs cannot tell ratio=1 from ratio=∞")
-    assert by_scope["soccer"].vacuous == "" and by_scope["3 tasks"].vacuous == ""
-    from tracking.claims_render import verdict_text
+    door = by_scope["door-open"]
+    assert door.outcome == "no verdict (ceiling)" and not door.verdict.has_verdict
+    assert verdict_text(door) == ("no verdict (ceiling): every run of both sides within 2 "
+                                  "points of the score's maximum 100")
+    assert door.holm == ""  # not in Holm's family
+    # soccer: every seed's difference is 1, so no paired spread: Welch's interval, said so
+    soccer = by_scope["soccer"]
+    assert soccer.method == "Welch t (unpaired: every seed's difference the same, no paired spread)"
+    assert soccer.outcome == "reproduced" and soccer.effect.point == pytest.approx(1.0)
+    # over the 3 tasks: the task-level differences 0, 0, 1 with a t interval over tasks
+    aggregate = by_scope["3 tasks"]
+    half = student_t.ppf(0.975, 2) * np.std([0, 0, 1], ddof=1) / math.sqrt(3)
+    assert aggregate.effect.point == pytest.approx(1 / 3)
+    assert aggregate.effect.high == pytest.approx(1 / 3 + half)
+    assert aggregate.outcome == "reproduced" and aggregate.method.startswith("t over tasks")
 
-    assert verdict_text(by_scope["door-open"]).startswith("reproduced (vacuous: every run")
+
+def test_near_bound_and_zero_spread_rows_get_no_verdict():
+    (claim,) = [c for c in load_claims() if c.id == "bc-metaworld"]
+    floor = [run("hammer", algo, s, score) for s in range(3)
+             for algo, score in (("preforl", 2.0 * (s == 1)), ("bc", 0.0))]
+    assert build_claims(floor, [claim]).rows[0].outcome == "no verdict (floor)"
+    # all 90 against all 80: a zero-width interval would read as certain
+    flat = [run("hammer", algo, s, score) for s in range(3)
+            for algo, score in (("preforl", 90.0), ("bc", 80.0))]
+    assert build_claims(flat, [claim]).rows[0].outcome == "no verdict (no spread)"
+    # one point of spread on one side is enough to judge
+    spread = [run("hammer", algo, s, score + (algo == "bc") * s)
+              for s in range(3) for algo, score in (("preforl", 90.0), ("bc", 80.0))]
+    assert build_claims(spread, [claim]).rows[0].outcome == "reproduced"
+
+
+def test_a_paired_row_names_its_method_and_its_data():
+    (claim,) = [c for c in load_claims() if c.id == "bc-metaworld"]
+    luck = [0.0, 30.0, -25.0, 12.0]  # a seed's shared luck, much larger than the effect
+    own = [0.0, 1.0, -1.0, 0.5]  # PREFORL's own noise
+    runs = [run("hammer", algo, s, 50.0 + luck[s] + gain)
+            for s in range(4) for algo, gain in (("preforl", 5.0 + own[s]), ("bc", 0.0))]
+    (row,) = build_claims(runs, [claim]).rows
+    assert row.method == "paired t (4 seeds, 3 df)" and row.outcome == "reproduced"
+    assert row.data.startswith("one demonstration set shared by every seed")
+    # the same scores from two sweeps: unpaired, said so, and the luck makes it inconclusive
+    other = [dataclasses.replace(r, sweep="second") if r.algo == "bc" else r for r in runs]
+    (row,) = build_claims(other, [claim]).rows
+    assert row.method == "Welch t (unpaired: a seed's runs come from different sweeps)"
+    assert row.outcome == "inconclusive"
+    # a dataset per seed
+    per_seed = [dataclasses.replace(r, params={**r.params, "dataset_id": f"d{r.seed}"})
+                for r in runs]
+    (row,) = build_claims(per_seed, [claim]).rows
+    assert row.data == "a demonstration set per seed" and row.method.startswith("paired t")
 
 
 def test_performance_profile_and_iqm_curve_by_hand():
@@ -222,9 +258,12 @@ def test_report_claims_section(claims_store, tmp_path):
                           log_to_mlflow=False)
     rows = list(csv.DictReader(open(tmp_path / "out" / "claims.csv")))
     by = {(r["claim"], r["comparison"], r["scope"], r["statistic"]): r for r in rows}
-    bc = by[("bc-metaworld", "PREFORL vs BC", "2 tasks", "IQM difference")]
+    bc = by[("bc-metaworld", "PREFORL vs BC", "2 tasks", "mean difference over tasks")]
     assert bc["verdict"] == "reproduced" and float(bc["effect"]) == pytest.approx(40.0)
-    assert by[("bc-metaworld", "PREFORL vs BC", "2 tasks", "P(A > B)")]["verdict"] == "reproduced"
+    assert bc["holm"] == "reproduced" and float(bc["p_value"]) < 0.05
+    # every task the same difference: the tasks' own errors, not a zero-width t over tasks
+    assert bc["method"].startswith("t over tasks' own errors (2 tasks")
+    assert not [r for r in rows if r["statistic"] == "P(A > B)"]
     hammer = by[("bc-metaworld", "PREFORL vs BC", "hammer", "difference of means")]
     assert hammer["verdict"] == "reproduced"
     assert float(hammer["paper_effect"]) == pytest.approx(98.7 - 93.3)
@@ -239,12 +278,19 @@ def test_report_claims_section(claims_store, tmp_path):
     assert by[("cpl-metaworld", "PREFORL vs CPL", "—", "")]["verdict"] == "no runs"
     assert {r["claim"] for r in rows} == {c.id for c in load_claims()}
 
-    setting = ("metaworld, obs=state, profile=quick, seeds 3/3 per task, 50 episodes; not the "
-               "paper's setting: obs state (paper: image); profile quick (paper: paper)")
+    setting = ("metaworld, obs=state, profile=quick, seeds 3/3 per task, 50 episodes; one "
+               "demonstration set shared by every seed (the spread is training and evaluation "
+               "noise); 0-100: success rate (%); not the paper's setting: obs state (paper: "
+               "image); profile quick (paper: paper)")
     markdown = report.markdown.read_text()
     assert "## Claims: the paper's claims and our verdicts" in markdown
     assert (f"| bc-metaworld | Table 4; Section 4 (MetaWorld) | PREFORL vs BC | 2 tasks | "
-            f"IQM difference | {setting} | > 0 | 40.0 [") in markdown
+            f"mean difference over tasks | {bc['method']} | {setting} | > 0 | 40.0 [") in markdown
+    # the rule's coverage, measured on these runs, printed beside it; tallies kept apart
+    coverage = next(line for line in markdown.splitlines() if line.startswith("Measured coverage"))
+    assert "per-task rows" in coverage and "over-task rows" in coverage
+    tally = next(line for line in markdown.splitlines() if line.startswith("All "))
+    assert "reproduced" in tally and "Under Holm's adjustment" in tally
     assert "suite metaworld (paper: adroit)" in markdown  # λ was the paper's Adroit ablation
     assert "*inconclusive* otherwise" in markdown  # the rule, stated
     assert "![Claim bc-metaworld: PREFORL vs BC" in markdown

@@ -6,7 +6,7 @@ except Maze2D's goals per episode, whose scale differs by maze; there a task's s
 as a percentage of the paper's PREFORL result on that maze (Table 3: umaze 2.22, medium 0.67,
 large 0.63 goals), so 100 means "as good as the paper" on every maze. The normalised scores of
 all (task, seed) runs are pooled and reduced by ``mean`` or ``iqm`` (interquartile mean,
-``tracking.stats.iqm``); ``group_score_ci`` adds a 95% stratified-bootstrap interval (seeds
+``tracking.inference.aggregates.iqm``); ``group_score_ci`` adds a 95% stratified-bootstrap interval (seeds
 resampled within each task).
 
 Used by the search trainable (``sweeps/grouped.py``, the objective its searcher sees) and by
@@ -20,8 +20,8 @@ from functools import cache
 
 import numpy as np
 
+from tracking.inference.aggregates import iqm, stratified_bootstrap_ci
 from tracking.paper import table_cells
-from tracking.stats import iqm, stratified_bootstrap_ci
 
 __all__ = ["STATISTICS", "group_score", "group_score_ci", "normalised"]
 

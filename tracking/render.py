@@ -8,7 +8,7 @@ import html
 import re
 from pathlib import Path
 
-from tracking.comparisons import Comparison
+from tracking.inference.comparisons import Comparison
 from tracking.tables import Cell, Column, Table
 
 __all__ = ["LEGEND", "STYLE", "cell_text", "comparison_rows", "comparisons_html",

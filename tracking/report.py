@@ -2,7 +2,7 @@
 
 Rebuilds the paper's tables (1-9) and figures (3, 4) from whatever finished runs the
 experiments hold, beside the published numbers, with IQM / bootstrap / probability-of-improvement
-comparisons, and a verdict on each of the paper's claims (``tracking.claims``) with performance
+comparisons, and a verdict on each of the paper's claims (``tracking.inference``) with performance
 profiles and IQM-over-training curves per compared pair. Writes ``DIR/report.md``,
 ``DIR/report.html`` (one file, figures inline), one CSV per table, ``comparisons.csv``,
 ``claims.csv`` and the PNG figures, and logs them all as artifacts (``report/``) of the sweeps'
@@ -21,11 +21,18 @@ from pathlib import Path
 from preforl.catalog import get_spec
 from preforl.errors import PreforlError
 from tracking import schema
-from tracking.claim_figures import claim_figures
-from tracking.claims import ClaimRow, build_claims
-from tracking.claims_render import CLAIMS_STYLE, claims_html, claims_markdown, write_claims_csv
-from tracking.comparisons import Comparison, build_comparisons
 from tracking.figures import sigma_effect, training_curves
+from tracking.inference.calibration import rule_coverage
+from tracking.inference.comparisons import Comparison, build_comparisons
+from tracking.inference.figures import claim_figures
+from tracking.inference.render import (
+    CLAIMS_STYLE,
+    Coverage,
+    claims_html,
+    claims_markdown,
+    write_claims_csv,
+)
+from tracking.inference.rows import ClaimRow, build_claims
 from tracking.mlflow_logger import DEFAULT_TRACKING_URI, MlflowLogger, TrackingError, make_client
 from tracking.render import (
     LEGEND,
@@ -54,6 +61,7 @@ class Report:
     figures: list[tuple[str, Path]]  # (caption, png)
     runs: LoadedRuns
     claims: list[ClaimRow] = field(default_factory=list)
+    coverage: Coverage = field(default_factory=dict)  # the rule's, measured on these runs
 
     @property
     def markdown(self) -> Path:
@@ -91,6 +99,7 @@ def build_report(tracking_uri: str, experiments: list[str], out: str | Path, *,
         report.figures.append(("Figure 4: effect of σ", path))
     claims = build_claims(runs.results)
     report.claims = claims.rows
+    report.coverage = rule_coverage(claims.contrasts)
     report.figures += claim_figures(claims.contrasts, out)
     write_claims_csv(report.claims, out / "claims.csv")
     for table in report.tables:
@@ -127,7 +136,7 @@ def _summary(report: Report, tracking_uri: str) -> list[str]:
 def _markdown(report: Report, title: str, tracking_uri: str) -> str:
     parts = [f"# {title}", "", *_summary(report, tracking_uri), "", f"Cells: {LEGEND}.", "",
              "## Claims: the paper's claims and our verdicts", "",
-             claims_markdown(report.claims), "", "CSV: `claims.csv`.", ""]
+             claims_markdown(report.claims, report.coverage), "", "CSV: `claims.csv`.", ""]
     for table in report.tables:
         parts += [f"## Table {table.spec.number}: {table.spec.title}", "",
                   f"{table.runs} runs; CSV: `{table.spec.name}.csv`. {table.spec.note}".rstrip(), "",
@@ -144,7 +153,8 @@ def _html(report: Report, title: str, tracking_uri: str) -> str:
     body = [f"<h1>{html.escape(title)}</h1>",
             *(f"<p>{inline_html(line)}</p>" for line in _summary(report, tracking_uri)),
             f'<p class="legend">Cells: {html.escape(LEGEND)}.</p>',
-            "<h2>Claims: the paper's claims and our verdicts</h2>", claims_html(report.claims)]
+            "<h2>Claims: the paper's claims and our verdicts</h2>",
+            claims_html(report.claims, report.coverage)]
     for table in report.tables:
         body += [f"<h2>Table {table.spec.number}: {html.escape(table.spec.title)}</h2>",
                  f'<p class="legend">{table.runs} runs. {inline_html(table.spec.note)}</p>',

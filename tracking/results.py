@@ -40,6 +40,7 @@ class RunResult:
     score: float  # eval/score at the last evaluated step
     curve: tuple[tuple[int, float], ...]  # (step, eval/score), steps increasing
     profile: str = ""  # the trial's profile tag (paper | quick); "" when the run has none
+    sweep: str = ""  # the sweep's parent run id: runs paired by seed must share it
 
     def setting(self, without: str | None = None) -> str:
         """The swept values as ``name=value, ...`` (minus ``without``): runs of one algorithm
@@ -96,7 +97,8 @@ def load_runs(client: MlflowClient, experiments: list[str]) -> LoadedRuns:
                 run_id=run.info.run_id, suite=tags["suite"], task=tags["task"],
                 algo=tags["algo"], ablation=tags["ablation"], seed=int(tags.get(schema.SEED, -1)),
                 params=dict(run.data.params), swept=_swept(tags, run.data.params),
-                score=curve[-1][1], curve=curve, profile=tags.get(schema.PROFILE, "")))
+                score=curve[-1][1], curve=curve, profile=tags.get(schema.PROFILE, ""),
+                sweep=tags[MLFLOW_PARENT_RUN_ID]))
     loaded.results = _with_fixed_settings(loaded.results)
     return loaded
 

@@ -25,9 +25,9 @@ from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID
 
 from tracking import schema
 from tracking.figures import panel_grid, save_figure
+from tracking.inference.aggregates import BOOTSTRAP_MIN_SEEDS
 from tracking.objective import group_score_ci
 from tracking.results import LoadedRuns, RunResult
-from tracking.verdicts import BOOTSTRAP_MIN_SEEDS
 
 __all__ = ["ConfigScore", "SearchSection", "add_search_sections", "search_sections"]
 

@@ -1,6 +1,6 @@
 """PREFORL against each baseline of a main table, by the practice of Agarwal et al. (2021):
 IQM with a 95% stratified-bootstrap interval per algorithm, and P(PREFORL > baseline), over
-the tasks that both have runs for (``tracking.stats``)."""
+the tasks that both have runs for (``tracking.inference.aggregates``)."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ from collections import defaultdict
 from dataclasses import dataclass
 
 from preforl.catalog import get_spec
+from tracking.inference.aggregates import compare
 from tracking.results import RunResult
-from tracking.stats import compare
 from tracking.tables import PAPER_NAMES, TABLES
 
 __all__ = ["Comparison", "build_comparisons"]

@@ -12,6 +12,11 @@ Statistical Precipice" (NeurIPS 2021), as implemented in their ``rliable`` libra
   ``n_x * n_y`` (the fraction of run pairs where X beats Y, ties counting 1/2), averaged over tasks.
   Its interval resamples the runs of X and of Y independently within each task.
 
+These describe (the report's tables, comparisons and figures); they do not decide. At 3 seeds a
+task the percentile bootstrap of the IQM difference covers about 0.85-0.91 of simulated
+campaigns (``python -m tracking.calibrate``), so the claims' verdicts use t intervals
+(``tracking.inference.effects``) instead.
+
 Scores are given either as a ``(runs x tasks)`` array or as a mapping ``task -> scores over seeds``
 (tasks may then have different numbers of runs).
 """
@@ -22,7 +27,7 @@ from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["Scores", "Seed", "Statistic", "TaskScores", "compare", "iqm",
+__all__ = ["BOOTSTRAP_MIN_SEEDS", "Scores", "Seed", "Statistic", "TaskScores", "compare", "iqm",
            "probability_of_improvement", "probability_of_improvement_ci", "stratified_bootstrap",
            "stratified_bootstrap_ci"]
 
@@ -30,6 +35,7 @@ TaskScores = Mapping[str, Sequence[float] | np.ndarray]
 Scores = TaskScores | np.ndarray
 Statistic = Callable[[list[np.ndarray]], float]
 Seed = int | np.random.Generator | None
+BOOTSTRAP_MIN_SEEDS = 3  # fewer seeds per task: a bootstrap interval is only their range
 
 
 def _per_task(scores: Scores | Sequence[np.ndarray], name: str = "scores") -> list[np.ndarray]:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.stats import mannwhitneyu, trim_mean
 
-from tracking.stats import (
+from tracking.inference.aggregates import (
     compare,
     iqm,
     probability_of_improvement,

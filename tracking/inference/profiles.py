@@ -8,7 +8,7 @@
   there (pooled over tasks) with a 95% stratified-bootstrap interval; a task whose runs have no
   score at a step sits that step out.
 
-The resampling is ``tracking.stats.stratified_bootstrap``.
+The resampling is ``tracking.inference.aggregates.stratified_bootstrap``.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from tracking.stats import Seed, TaskScores, iqm, stratified_bootstrap, stratified_bootstrap_ci
+from tracking.inference.aggregates import Seed, TaskScores, iqm, stratified_bootstrap, stratified_bootstrap_ci
 
 __all__ = ["iqm_curve", "performance_profile"]
 

@@ -1,6 +1,6 @@
 """One PNG per claim and setting with runs: the performance profiles of the compared groups
 (fraction of runs above each score, 95% bootstrap bands) and their IQM over training (95%
-bootstrap intervals), from ``tracking.profiles``; matplotlib's object API, no display."""
+bootstrap intervals), from ``tracking.inference.profiles``; matplotlib's object API, no display."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from preforl.catalog import get_spec
-from tracking.claims import Contrast
-from tracking.profiles import iqm_curve, performance_profile
+from tracking.inference.contrasts import Contrast
+from tracking.inference.profiles import iqm_curve, performance_profile
 from tracking.results import RunResult
 
 __all__ = ["claim_figures"]
