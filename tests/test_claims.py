@@ -187,6 +187,22 @@ def test_runs_at_the_ceiling_get_no_verdict_and_the_rest_are_judged():
     assert aggregate.outcome == "reproduced" and aggregate.method.startswith("t over tasks")
 
 
+def test_an_aggregate_leaves_out_the_tasks_at_a_bound():
+    """Tasks at 100 on both sides add zeros that carry no information: the mean over tasks is
+    taken over the others, and says how many it left out."""
+    (claim,) = [c for c in load_claims() if c.id == "bc-metaworld"]
+    runs = [run(task, algo, s, 100.0) for task in ("door-open", "button-press") for s in range(3)
+            for algo in ("preforl", "bc")]
+    runs += [run(task, algo, s, base + s * (2 if algo == "bc" else 1) + gain * (algo == "preforl"))
+             for task, base, gain in (("soccer", 40.0, 10.0), ("sweep", 60.0, 4.0))
+             for s in range(3) for algo in ("preforl", "bc")]
+    (aggregate,) = [r for r in build_claims(runs, [claim]).rows if r.scope == "4 tasks"]
+    # soccer: 10 - 1 (BC's seeds climb 1 more a seed) = 9; sweep: 4 - 1 = 3
+    assert aggregate.effect.point == pytest.approx(6.0)
+    assert aggregate.method.startswith("t over tasks (2 tasks, 1 df)")
+    assert aggregate.method.endswith("2 at a ceiling or floor left out")
+
+
 def test_near_bound_and_zero_spread_rows_get_no_verdict():
     (claim,) = [c for c in load_claims() if c.id == "bc-metaworld"]
     floor = [run("hammer", algo, s, score) for s in range(3)

@@ -4,10 +4,11 @@ A claim with runs in several settings gets rows for each (``tracking.inference.c
 one without runs in any gets a "no runs" row. Each compared pair gets an aggregate row over 2
 tasks or more (the mean of the task-level differences, on the scale of
 ``tracking.inference.scales``), then a row per task (per-task claims, or a pair with a single
-task). Each row names its method (paired or not, and why not), whether its seeds shared one
-demonstration set, and its verdict by ``tracking.inference.verdicts``; then Holm's adjustment
-over every row with a verdict gives each its family-wise decision
-(``tracking.inference.multiplicity``).
+task). A task whose runs all sit at a ceiling or floor tells nothing of the difference, so an
+aggregate leaves it out (and says so) while 2 tasks or more remain. Each row names its method
+(paired or not, and why not), whether its seeds shared one demonstration set, and its verdict
+by ``tracking.inference.verdicts``; then Holm's adjustment over every row with a verdict gives
+each its family-wise decision (``tracking.inference.multiplicity``).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from tracking.inference.scales import scale_of
 from tracking.inference.verdicts import (
     DECIDED,
     INCONCLUSIVE,
+    NO_SPREAD,
     Verdict,
     equivalence,
     no_verdict,
@@ -109,13 +111,13 @@ def _rows(contrast: Contrast) -> list[ClaimRow]:
     threshold = claim.margin if claim.kind == "equivalence" else claim.min_effect
     per_task = {task: _task_effect(contrast, task) for task in tasks}
 
+    def blocked(scope_tasks: Sequence[str]) -> Verdict | None:
+        return no_verdict([scale.normalize(t, side[t]) for t in scope_tasks for side in (a, b)],
+                          scale.bounds)
+
     def judged(effect: Effect, scope_tasks: Sequence[str]) -> Verdict:
-        blocked = no_verdict([scale.normalize(t, side[t]) for t in scope_tasks
-                              for side in (a, b)], scale.bounds)
-        if blocked:
-            return blocked
         judge = equivalence if claim.kind == "equivalence" else superiority
-        return judge(effect, threshold)
+        return blocked(scope_tasks) or judge(effect, threshold)
 
     def data(scope_tasks: Sequence[str]) -> str:
         counts = {contrast.datasets(t) for t in scope_tasks}
@@ -124,23 +126,29 @@ def _rows(contrast: Contrast) -> list[ClaimRow]:
 
     rows = []
     if len(tasks) > 1:
+        # a task at a ceiling or floor tells nothing of the difference: pooled without it
+        free = [t for t in tasks if (v := blocked([t])) is None or v.outcome == NO_SPREAD]
+        pool = free if len(free) > 1 else tasks
         effect = tasks_difference([per_task[t][0].scaled(scale.factors.get(t, 1.0))
-                                   for t in tasks])
-        paired = sum(contrast.pairing(t).paired for t in tasks)
-        method = (f"{effect.method} ({len(tasks)} tasks, {effect.df:g} df); "
-                  f"{paired} of {len(tasks)} tasks paired by seed")
+                                   for t in pool])
+        verdict = judged(effect, pool)
+        paired = sum(contrast.pairing(t).paired for t in pool)
+        left_out = (f"; {len(tasks) - len(pool)} at a ceiling or floor left out"
+                    if len(pool) < len(tasks) else "")
+        method = (f"{effect.method} ({len(pool)} tasks, {effect.df:g} df); {paired} of "
+                  f"{len(pool)} paired by seed{left_out}" if verdict.has_verdict else "")
         rows.append(ClaimRow(claim, comparison, f"{len(tasks)} tasks", MEAN_OVER_TASKS,
                              contrast.setting.text(_seeds_text(a, b)), differs, threshold, effect,
-                             judged(effect, tasks), method=method, data=data(tasks),
-                             unit=scale.unit))
+                             verdict, method=method, data=data(tasks), unit=scale.unit))
     if claim.per_task or len(tasks) == 1:
         for task in tasks:
             effect, method = per_task[task]
+            verdict = judged(effect, [task])
             rows.append(ClaimRow(
                 claim, comparison, task, PER_TASK,
                 contrast.setting.text(f"seeds {len(a[task])}/{len(b[task])}"), differs,
-                threshold, effect, judged(effect, [task]), _paper_effect(claim, contrast, task),
-                method=method, data=data([task])))
+                threshold, effect, verdict, _paper_effect(claim, contrast, task),
+                method=method if verdict.has_verdict else "", data=data([task])))
     return rows
 
 

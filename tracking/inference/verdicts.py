@@ -27,7 +27,7 @@ import numpy as np
 from tracking.inference.effects import Effect
 from tracking.inference.power import MAX_SEEDS, POWER, seeds_for_power
 
-__all__ = ["BOUND_MARGIN", "DECIDED", "INCONCLUSIVE", "NOT_REPRODUCED", "NO_VERDICTS",
+__all__ = ["BOUND_MARGIN", "DECIDED", "INCONCLUSIVE", "NOT_REPRODUCED", "NO_SPREAD", "NO_VERDICTS",
            "REPRODUCED", "RULE", "Verdict", "equivalence", "no_verdict", "superiority"]
 
 REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE = "reproduced", "not reproduced", "inconclusive"
@@ -40,7 +40,8 @@ BOUND_MARGIN = 2.0  # points of the score's 0-100 scale
 RULE = (
     "Verdicts, by one rule. *No verdict* where the runs cannot decide: every run of both "
     f"sides within {BOUND_MARGIN:g} points of the score's bound (a ceiling or a floor), or "
-    "every run of each side the same score. Otherwise superiority (A beats B): *reproduced* "
+    "every run of each side the same score; a mean over tasks leaves out the tasks at a "
+    "ceiling or floor while 2 or more remain. Otherwise superiority (A beats B): *reproduced* "
     "when the 95% interval of A - B lies above 0 (above the claimed minimum effect where a "
     "claim names one), *not reproduced* when it lies at or below it, *inconclusive* "
     "otherwise; equivalence (A performs as B within ±m): *reproduced* when the interval lies "
