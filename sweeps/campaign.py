@@ -23,6 +23,8 @@ A campaign file::
     # max_concurrent, search_seed, objective = "mean" | "iqm", scheduler = "asha",
     # grace_period, reduction_factor
     eval_episodes = 50
+    until_decided = true  # --until-decided: seeds added in rounds where a verdict is open,
+    max_seeds = 10        # up to --max-seeds (sweeps/rounds.py)
     note = "why this sweep is here"
 
 Every sweep's options are the ones ``sweeps/run.py`` takes; a file with an unknown key, suite or
@@ -58,7 +60,7 @@ _TOP_KEYS = {"description", "defaults", "sweep"}
 _SEARCH_KEYS = ("search", "space", "num_samples", "max_concurrent", "search_seed", "objective",
                 "scheduler", "grace_period", "reduction_factor")
 _SWEEP_KEYS = {"name", "suite", "tasks", "algos", "ablation", "seeds", "profile", "set", "grid",
-               "eval_episodes", "note", *_SEARCH_KEYS}
+               "eval_episodes", "note", "until_decided", "max_seeds", *_SEARCH_KEYS}
 
 
 @dataclass(frozen=True)
@@ -167,7 +169,12 @@ def _argv(options: dict[str, Any]) -> list[str]:
     for key in ("ablation", "profile"):
         if key in options:
             argv += [f"--{key}", str(options[key])]
-    for key in ("seeds", "eval_episodes"):
+    if "until_decided" in options:
+        if not isinstance(options["until_decided"], bool):
+            raise ConfigError(f"key until_decided must be true or false, got "
+                              f"{options['until_decided']!r}")
+        argv += ["--until-decided"] if options["until_decided"] else []
+    for key in ("seeds", "eval_episodes", "max_seeds"):
         if key in options:
             if not isinstance(options[key], int) or isinstance(options[key], bool):
                 raise ConfigError(f"key {key} must be a whole number, got "

@@ -78,6 +78,12 @@ def parser(kind: type[argparse.ArgumentParser] = argparse.ArgumentParser
     p.add_argument("--report-dir", help="where the sweep's report goes (default: "
                                         "STORAGE/../reports/EXPERIMENT)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted sweep")
+    p.add_argument("--until-decided", action="store_true",
+                   help="after the sweep's seeds, add seeds in rounds to the compared settings "
+                        "whose claim verdict is still open, until decided or --max-seeds "
+                        "(a group-sequential rule: tracking/inference/sequential.py)")
+    p.add_argument("--max-seeds", type=at_least(2), default=10,
+                   help="with --until-decided: the most seeds a setting gets (default 10)")
     add_search_arguments(p)  # --search, --space, --num-samples, ...: sweeps/search.py
     p.add_argument("--tensorboard", action="store_true",
                    help="also write TensorBoard event files in each trial's folder")

@@ -45,7 +45,7 @@ def sweep_callback(args: argparse.Namespace, plan: SweepPlan, storage: Path, rep
     from tracking.archive import archive_folder
 
     trials = plan.trials
-    return MlflowSweepCallback(tracking_uri, plan.experiment, plan.experiment, {
+    return MlflowSweepCallback(tracking_uri, plan.experiment, plan.state_name, {
         "suite": plan.suite.name, "ablation": args.ablation, "profile": args.profile,
         "trials": len(trials), "algos": ",".join(sorted({t.algo for t in trials})),
         "tasks": ",".join(sorted({t.task for t in trials})), "storage": str(storage)},

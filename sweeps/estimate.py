@@ -45,7 +45,7 @@ from preforl.trainer import Trainer
 if TYPE_CHECKING:
     from sweeps.run import SweepPlan
 
-__all__ = ["Calibration", "Estimate", "calibrate", "estimate_plans", "record_trial"]
+__all__ = ["Calibration", "Estimate", "calibrate", "estimate_plans", "hours_text", "record_trial"]
 
 TRIAL_START_S = 10.0  # an allowance for a trial's start: Ray worker, imports, dataset load
 _PROBE_STEPS = 20  # env steps timed per calibration episode
@@ -186,16 +186,16 @@ class Estimate:
 
     def sweep_wall(self, experiment: str) -> str:
         """One sweep's share of the wall time (its trials, as many at a time as for all)."""
-        return _hours(self.sweep_trial_s.get(experiment, 0.0) / self.parallel)
+        return hours_text(self.sweep_trial_s.get(experiment, 0.0) / self.parallel)
 
     def summary(self) -> str:
         counts = {name: self.sources.get(name, 0)
                   for name in ("observed", "kin", "cached", "measured")}
         probes = counts["cached"] + counts["measured"]
         cpus = os.cpu_count() or 1
-        return (f"estimated wall time on this machine: {_hours(self.wall_s)} ({self.trials} trials, "
-                f"{self.parallel} at a time; trial time {_hours(self.train_s)} training, "
-                f"{_hours(self.eval_s)} evaluation, {_hours(self.start_s)} start-up at "
+        return (f"estimated wall time on this machine: {hours_text(self.wall_s)} ({self.trials} trials, "
+                f"{self.parallel} at a time; trial time {hours_text(self.train_s)} training, "
+                f"{hours_text(self.eval_s)} evaluation, {hours_text(self.start_s)} start-up at "
                 f"{TRIAL_START_S:g} s a trial); calibration of the trials: {counts['observed']} "
                 f"from finished trials of their kind, {counts['kin']} of kin kinds, "
                 f"{counts['cached']} from cached probes, "
@@ -310,7 +310,7 @@ def _locked_cache() -> Iterator[dict[str, Any]]:
         tmp.replace(path)
 
 
-def _hours(seconds: float) -> str:
+def hours_text(seconds: float) -> str:
     if seconds < 60:
         return f"{seconds:.0f} s"
     return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"

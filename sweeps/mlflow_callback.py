@@ -126,10 +126,10 @@ class MlflowSweepCallback(tune.Callback):
             run = find_or_create_run(
                 parent.client, self._experiment_id, key_tag=schema.TRIAL_KEY, key=spec.key,
                 run_name=spec.key, parent_run_id=parent.run_id, reopen=reopen,
-                tags=schema.trial_tags(suite=spec.suite, task=spec.task, algo=spec.algo,
-                                       ablation=spec.ablation, seed=spec.seed,
-                                       profile=spec.profile, swept=spec.swept,
-                                       git_commit=git_commit()))
+                tags={**schema.trial_tags(suite=spec.suite, task=spec.task, algo=spec.algo,
+                                          ablation=spec.ablation, seed=spec.seed,
+                                          profile=spec.profile, swept=spec.swept,
+                                          git_commit=git_commit()), **spec.tags})
             config = spec.config(get_suite(spec.suite))
             run.log_params(config.to_params())
             run.log_config({"spec": spec.as_dict(), "config": config.to_params()})

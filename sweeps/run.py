@@ -88,6 +88,15 @@ class SweepPlan:
     trials: list[TrialSpec]
     experiment: str
     search: Any = None  # --search random|optuna: its sweeps.search.SearchPlan (trials: planned)
+    round: int = 0  # --until-decided: the round of added seeds these trials are (0: the sweep's)
+    # --until-decided: every trial its rounds could add, to --max-seeds (the most it can take)
+    most: tuple[TrialSpec, ...] = ()
+
+    @property
+    def state_name(self) -> str:
+        """The Ray storage folder and MLflow parent run of these trials: a round's its own,
+        its runs in the sweep's experiment."""
+        return f"{self.experiment}-round{self.round}" if self.round else self.experiment
 
 
 def plan_sweep(args: argparse.Namespace) -> SweepPlan:
@@ -99,19 +108,89 @@ def plan_sweep(args: argparse.Namespace) -> SweepPlan:
     unknown = [a for a in algos if a not in ALGORITHMS]
     if unknown:
         raise ConfigError(f"unknown algo {', '.join(unknown)}; valid: {', '.join(ALGORITHMS)}")
+    if args.search != "grid" and args.until_decided:
+        raise ConfigError("--until-decided adds seeds to a grid's compared settings; a search "
+                          "(--search) picks configurations instead: drop one of them")
     if args.search != "grid":  # a search of --space, each configuration over seeds: sweeps/search.py
         search = plan_search(args, suite, tasks, algos, DEFAULT_SEEDS[args.profile]
                              if args.seeds is None else args.seeds)
         return SweepPlan(suite, tasks, planned_runs(search), args.experiment or
                          f"{suite.name}-{args.search}-{args.profile}", search)
     check_grid_arguments(args)
+    _check_rounds(args)
     trials = expand_trials(
         suite, tasks=tasks, algos=algos, seeds=DEFAULT_SEEDS[args.profile] if args.seeds is None
         else args.seeds, profile=args.profile, ablation=args.ablation,
         overrides=parse_assignments(args.set), grids=parse_grids(args.grid),
         eval_episodes=args.eval_episodes)
     experiment = args.experiment or f"{suite.name}-{args.ablation}-{args.profile}"
-    return SweepPlan(suite, tasks, trials, experiment)
+    most: tuple[TrialSpec, ...] = ()
+    if args.until_decided:
+        most = tuple(expand_trials(
+            suite, tasks=tasks, algos=algos, seeds=args.max_seeds, profile=args.profile,
+            ablation=args.ablation, overrides=parse_assignments(args.set),
+            grids=parse_grids(args.grid), eval_episodes=args.eval_episodes))
+    return SweepPlan(suite, tasks, trials, experiment, most=most)
+
+
+def _check_rounds(args: argparse.Namespace) -> None:
+    if not args.until_decided:
+        return
+    from tracking.inference.sequential import schedule
+
+    first = DEFAULT_SEEDS[args.profile] if args.seeds is None else args.seeds
+    try:
+        schedule(first, args.max_seeds)
+    except ValueError as error:
+        raise ConfigError(f"--until-decided: {error}") from None
+
+
+def _looks(args: argparse.Namespace) -> list[int]:
+    from tracking.inference.sequential import schedule
+
+    return schedule(DEFAULT_SEEDS[args.profile] if args.seeds is None else args.seeds,
+                    args.max_seeds)
+
+
+def _tune_rounds(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: Path,
+                 tracking_uri: str, trainable: Any,
+                 campaign: CampaignContext | None = None) -> int:
+    """The sweep's trials, then (``--until-decided``) a round of seeds at a time for the
+    settings whose verdict is still open (``sweeps/rounds.py``), until none is or the last
+    look; a resumed sweep goes on with the round it stopped in."""
+    code = _tune(args, plan, storage, report_dir, tracking_uri, trainable, campaign)
+    if not args.until_decided or code != 0:
+        return code
+    from sweeps.rounds import added_trials, sequential_table, write_sequential_csv
+    from tracking.archive import finished_trials
+    from tracking.inference.sequential import sequential_verdicts
+    from tracking.results import load_runs
+
+    looks = _looks(args)
+    client = make_client(tracking_uri)
+    for number in range(1, len(looks)):
+        rows = sequential_verdicts(load_runs(client, [plan.experiment]).results, looks)
+        asking = [r for r in rows if r.open and r.look.number == number]
+        trials = added_trials(plan.suite, plan.most, asking, range(looks[number - 1],
+                                                                   looks[number]), number)
+        if not trials:
+            break
+        added = replace(plan, trials=trials, round=number)
+        resume = (storage / added.state_name).exists()
+        if not resume:  # a round restored from an archive keeps its finished trials
+            done = finished_trials(client, plan.experiment)
+            added = replace(added, trials=[t for t in trials if t.key not in done])
+        print(f"round {number} of --until-decided: {len(trials)} trials (seeds "
+              f"{looks[number - 1]}-{looks[number] - 1}) for {len(asking)} open row"
+              f"{'s' if len(asking) != 1 else ''}{', resumed' if resume else ''}", flush=True)
+        code = _tune(argparse.Namespace(**{**vars(args), "resume": resume}), added, storage,
+                     report_dir, tracking_uri, trainable, campaign)
+        if code != 0:
+            return code
+    rows = sequential_verdicts(load_runs(client, [plan.experiment]).results, looks)
+    print(sequential_table(rows))
+    write_sequential_csv(rows, report_dir / "sequential.csv")
+    return 0
 
 
 def run_sweep(args: argparse.Namespace, trainable: Any = None) -> int:
@@ -133,7 +212,7 @@ def run_sweep(args: argparse.Namespace, trainable: Any = None) -> int:
         args.report_dir or storage.parent / "reports" / plan.experiment, "--report-dir")
     tracking_uri = checked_tracking_uri(args)
     start_ray(address, args.num_cpus)
-    return _tune(args, plan, storage, report_dir, tracking_uri, trainable)
+    return _tune_rounds(args, plan, storage, report_dir, tracking_uri, trainable)
 
 
 def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
@@ -212,9 +291,9 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
         print(f"{heading} ({len(plan.trials)} trials{', resumed' if sweep_args.resume else ''})"
               + (f"\n  why: {sweep.note}" if sweep.note else ""), flush=True)
         sweep_reports = writable_folder(reports / sweep.experiment, "--report-dir")
-        code = _tune(sweep_args, plan, storage, sweep_reports, tracking_uri, trainable,
-                     campaign=CampaignContext(campaign.name, campaign.experiments, report_dir,
-                                              sweep.note))
+        code = _tune_rounds(sweep_args, plan, storage, sweep_reports, tracking_uri, trainable,
+                            campaign=CampaignContext(campaign.name, campaign.experiments, report_dir,
+                                                     sweep.note))
         if code == INTERRUPTED:  # Ctrl-C stops the campaign, not just its sweep
             print(f"{heading}: stopped; continue the campaign with --resume", flush=True)
             return code
@@ -260,7 +339,7 @@ def _dry_run(args: argparse.Namespace, plans: list[SweepPlan], campaign: str | N
     """Prints the trials, their count, the generated datasets not made yet and an estimated
     wall time on this machine; starts no Ray and no trial."""
     from preforl.data.minari_store import dataset_exists, datasets_root
-    from sweeps.estimate import estimate_plans
+    from sweeps.estimate import estimate_plans, hours_text
 
     estimate = estimate_plans(plans, cpus_per_trial=args.cpus_per_trial,
                               eval_workers=args.eval_workers, num_cpus=args.num_cpus)
@@ -271,6 +350,15 @@ def _dry_run(args: argparse.Namespace, plans: list[SweepPlan], campaign: str | N
             print(f"  {trial.key}")
     total = sum(len(plan.trials) for plan in plans)
     print(f"{campaign or 'sweep'}: {total} trials")
+    rounds = [plan for plan in plans if plan.most]
+    if rounds:  # --until-decided: from no round added to every setting at --max-seeds
+        most = [replace(plan, trials=list(plan.most)) if plan.most else plan for plan in plans]
+        largest = estimate_plans(most, cpus_per_trial=args.cpus_per_trial,
+                                 eval_workers=args.eval_workers, num_cpus=args.num_cpus)
+        print(f"with --until-decided: at least {total} trials (about {hours_text(estimate.wall_s)}: "
+              f"every verdict decided at the first look), at most "
+              f"{sum(len(p.trials) for p in most)} (about {hours_text(largest.wall_s)}: every "
+              f"setting to its --max-seeds)")
     datasets = generated_datasets((plan.suite, plan.trials) for plan in plans)
     if datasets:  # what the trials make on first use (the estimate leaves their time out)
         missing = [did for did in datasets if not dataset_exists(did)]
@@ -306,7 +394,7 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
         raise PreforlError(
             f"one trial needs {needed} but the cluster has {available}; lower "
             f"--cpus-per-trial/--eval-workers/--gpus-per-trial or add nodes")
-    trials, experiment = plan.trials, plan.experiment
+    trials, experiment, name = plan.trials, plan.experiment, plan.state_name
     callback = sweep_callback(args, plan, storage, report_dir, tracking_uri, campaign)
     runnable = tune.with_resources(trainable or train_trial, resources)
     # The classic trial table, whose columns can be chosen (Tune's newer one shows the spec
@@ -319,11 +407,11 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
         loggers.append(TBXLoggerCallback())
     reporter = tune.CLIReporter(metric_columns=TABLE_METRICS,
                                 parameter_columns=table_parameters(trials))
-    resumed = args.resume and tune_state_saved(storage / experiment)
+    resumed = args.resume and tune_state_saved(storage / name)
     if resumed:
-        put_trials_in_plan_order(storage / experiment, [t.key for t in trials])
+        put_trials_in_plan_order(storage / name, [t.key for t in trials])
         with callback.restoring():  # the restored callbacks log where this command says
-            tuner = tune.Tuner.restore(str(storage / experiment), runnable,
+            tuner = tune.Tuner.restore(str(storage / name), runnable,
                                        resume_unfinished=True, resume_errored=True)
     else:  # a new sweep, or one whose driver was killed before Tune saved its state
         space = {"spec": tune.grid_search([t.as_dict() for t in trials]),
@@ -337,7 +425,7 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
                 # MuJoCo, Ray imports: about 9 s here) is paid once, not per trial
                 reuse_actors=True),
             run_config=tune.RunConfig(
-                name=experiment, storage_path=str(storage), callbacks=[callback, *loggers],
+                name=name, storage_path=str(storage), callbacks=[callback, *loggers],
                 progress_reporter=reporter,
                 failure_config=tune.FailureConfig(max_failures=args.max_failures),
                 checkpoint_config=tune.CheckpointConfig(num_to_keep=2)))
@@ -353,9 +441,9 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
         if spec is not None:
             rows.append((spec, result.metrics or {}, result.error))
     print(format_table(rows))
-    print(f"\n{ui_lines(tracking_uri, [experiment])}\nRay results: {storage / experiment}")
+    print(f"\n{ui_lines(tracking_uri, [experiment])}\nRay results: {storage / name}")
     write_report(tracking_uri, [experiment], report_dir)
-    return sweep_exit_code(storage / experiment,
+    return sweep_exit_code(storage / name,
                            [(spec.key, error) for spec, _, error in rows if error is not None])
 
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from preforl.config import TrainConfig, parse_value
@@ -50,6 +50,8 @@ class TrialSpec:
     ablation: str
     swept: dict[str, Any]  # the grid values of this trial (params that vary in the sweep)
     values: dict[str, Any]  # every hyperparameter override (swept ones included)
+    # tags of the trial's run beyond the schema's: an added round's (``sweeps/rounds.py``)
+    tags: dict[str, str] = field(default_factory=dict)
 
     def config(self, suite: Suite) -> TrainConfig:
         return suite.config(self.profile, **self.values)

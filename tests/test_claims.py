@@ -159,6 +159,17 @@ def test_a_compound_claim_compares_a_pair_that_differs_in_two_params():
     assert "no runs of both" in build_claims(runs[:6], [claim]).rows[0].setting
 
 
+def test_the_transition_batch_reading_compares_default_preforl_with_bc_at_k_1():
+    runs = [run("soccer", "preforl", s, 60.0 + s, k=100, window=200) for s in range(3)]
+    runs += [run("soccer", "bc", s, 40.0 + 2 * s, k=1, window=1) for s in range(3)]
+    runs += [run("soccer", "bc", s, 70.0, k=100, window=200) for s in range(3)]  # not this one
+    (claim,) = [c for c in load_claims() if c.id == "bc-metaworld-transitions"]
+    (row,) = build_claims(runs, [claim]).rows
+    assert row.comparison == "PREFORL (k=100, window=200) vs BC (k=1, window=1)"
+    assert row.effect.point == pytest.approx(19.0) and row.outcome == "reproduced"
+    assert row.paper_effect == pytest.approx(42.7)  # soccer: 67.7 - 25.0
+
+
 def test_runs_at_the_ceiling_get_no_verdict_and_the_rest_are_judged():
     """door-open and button-press at 100 for every ratio and seed: equivalence there would say
     nothing, so those rows get no verdict; soccer and the aggregate are judged."""

@@ -12,8 +12,8 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Any
 
-__all__ = ["ARTIFACT_CHECKPOINT", "ARTIFACT_CONFIG", "ARTIFACT_REPORT", "CONFIG", "DATASET_ID",
-           "ERROR", "GIT_COMMIT", "PROFILE", "RUN_INFO", "SCORE", "SEED", "STOPPED_AT",
+__all__ = ["ARTIFACT_CHECKPOINT", "ARTIFACT_CONFIG", "ARTIFACT_REPORT", "ASKED_BY", "CONFIG",
+           "DATASET_ID", "ERROR", "GIT_COMMIT", "PROFILE", "ROUND", "RUN_INFO", "SCORE", "SEED", "STOPPED_AT",
            "STOPPED_BY", "SWEEP", "SWEPT", "TRIAL_KEY", "TRIAL_TAGS", "swept_names", "trial_tags"]
 
 SWEEP = "sweep"  # parent run: the sweep's name
@@ -33,6 +33,10 @@ STOPPED_AT = "stopped_at_step"  # the gradient step it was stopped at
 RUN_INFO = ("dataset_id", "node_id", "device", "gpu_ids", "trained_precision")
 DATASET_ID = "dataset_id"  # param: the Minari dataset a trial trained on
 SCORE = "eval/score"
+# a trial of a round added by --until-decided (sweeps/rounds.py): its round, and the claims
+# whose open verdicts asked for it
+ROUND = "round"
+ASKED_BY = "asked_by"
 ARTIFACT_CONFIG = "config.json"  # the trial's resolved config
 ARTIFACT_CHECKPOINT = "checkpoint"  # the trial's final checkpoint folder
 ARTIFACT_REPORT = "report"  # the report, on the sweeps' parent runs

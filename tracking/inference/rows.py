@@ -57,6 +57,8 @@ class ClaimRow:
     data: str = ""  # one demonstration set for every seed, or one per seed
     unit: str = ""  # aggregate rows: what the pooled 0-100 means
     holm: str = ""  # the decision under Holm's adjustment over the report's rows
+    tasks: tuple[str, ...] = ()  # the tasks the row pools (a task's row: that one)
+    sides: tuple[tuple[str, ...], tuple[str, ...]] = ((), ())  # the values of A and of B
 
     @property
     def outcome(self) -> str:
@@ -69,8 +71,10 @@ class Claims:
     contrasts: list[Contrast]
 
 
-def build_claims(results: Iterable[RunResult], claims: Sequence[Claim] | None = None) -> Claims:
-    """Every claim's rows, in the claims' order, and the contrasts they came from."""
+def build_claims(results: Iterable[RunResult], claims: Sequence[Claim] | None = None, *,
+                 confidence: float = 0.95) -> Claims:
+    """Every claim's rows, in the claims' order, and the contrasts they came from; intervals at
+    ``confidence`` (a sequential look's own level: ``tracking.inference.sequential``)."""
     results = list(results)
     out = Claims([], [])
     for claim in load_claims() if claims is None else claims:
@@ -80,7 +84,7 @@ def build_claims(results: Iterable[RunResult], claims: Sequence[Claim] | None = 
         for values_a, values_b in claim.pairs():
             mine = [c for c in found if (c.values_a, c.values_b) == (values_a, values_b)]
             for contrast in mine:
-                out.rows += _rows(contrast)
+                out.rows += _rows(contrast, confidence)
             if not mine:
                 out.rows.append(_no_runs(claim, runs, values_a, values_b))
     out.rows = _with_holm(out.rows)
@@ -99,7 +103,7 @@ def _with_holm(rows: list[ClaimRow]) -> list[ClaimRow]:
     return out
 
 
-def _rows(contrast: Contrast) -> list[ClaimRow]:
+def _rows(contrast: Contrast, confidence: float) -> list[ClaimRow]:
     """The aggregate row (with 2 tasks or more), then one per task (per-task claims, and any
     claim whose runs cover a single task)."""
     claim = contrast.claim
@@ -109,7 +113,8 @@ def _rows(contrast: Contrast) -> list[ClaimRow]:
     comparison = f"{contrast.label_a} vs {contrast.label_b}"
     differs = contrast.setting.differs(claim)
     threshold = claim.margin if claim.kind == "equivalence" else claim.min_effect
-    per_task = {task: _task_effect(contrast, task) for task in tasks}
+    per_task = {task: _task_effect(contrast, task, confidence) for task in tasks}
+    sides = (contrast.values_a, contrast.values_b)
 
     def blocked(scope_tasks: Sequence[str]) -> Verdict | None:
         return no_verdict([scale.normalize(t, side[t]) for t in scope_tasks for side in (a, b)],
@@ -130,7 +135,7 @@ def _rows(contrast: Contrast) -> list[ClaimRow]:
         free = [t for t in tasks if (v := blocked([t])) is None or v.outcome == NO_SPREAD]
         pool = free if len(free) > 1 else tasks
         effect = tasks_difference([per_task[t][0].scaled(scale.factors.get(t, 1.0))
-                                   for t in pool])
+                                   for t in pool], confidence)
         verdict = judged(effect, pool)
         paired = sum(contrast.pairing(t).paired for t in pool)
         left_out = (f"; {len(tasks) - len(pool)} at a ceiling or floor left out"
@@ -139,7 +144,8 @@ def _rows(contrast: Contrast) -> list[ClaimRow]:
                   f"{len(pool)} paired by seed{left_out}" if verdict.has_verdict else "")
         rows.append(ClaimRow(claim, comparison, f"{len(tasks)} tasks", MEAN_OVER_TASKS,
                              contrast.setting.text(_seeds_text(a, b)), differs, threshold, effect,
-                             verdict, method=method, data=data(tasks), unit=scale.unit))
+                             verdict, method=method, data=data(tasks), unit=scale.unit,
+                             tasks=tuple(pool), sides=sides))
     if claim.per_task or len(tasks) == 1:
         for task in tasks:
             effect, method = per_task[task]
@@ -148,22 +154,23 @@ def _rows(contrast: Contrast) -> list[ClaimRow]:
                 claim, comparison, task, PER_TASK,
                 contrast.setting.text(f"seeds {len(a[task])}/{len(b[task])}"), differs,
                 threshold, effect, verdict, _paper_effect(claim, contrast, task),
-                method=method if verdict.has_verdict else "", data=data([task])))
+                method=method if verdict.has_verdict else "", data=data([task]),
+                tasks=(task,), sides=sides))
     return rows
 
 
-def _task_effect(contrast: Contrast, task: str) -> tuple[Effect, str]:
+def _task_effect(contrast: Contrast, task: str, confidence: float) -> tuple[Effect, str]:
     """The task's effect and its method: paired by seed where the design is, else Welch's."""
     pairing = contrast.pairing(task)
     if pairing.paired:
-        effect = paired_difference(pairing.differences)
+        effect = paired_difference(pairing.differences, confidence)
         if effect.se > 0:
             return effect, f"paired t ({effect.seeds} seeds, {effect.df:g} df)"
         why = "unpaired: every seed's difference the same, no paired spread"
     else:
         why = pairing.why_not
     a, b = (contrast.scores(side)[task] for side in (contrast.a, contrast.b))
-    effect = welch_difference(a, b)
+    effect = welch_difference(a, b, confidence)
     return effect, f"Welch t ({why})"
 
 
