@@ -324,7 +324,12 @@ def test_html_renders_in_headless_chromium(store, tmp_path, browser_page):
     browser_page.goto(report.html.as_uri(), wait_until="load")
     images = browser_page.evaluate(
         "Array.from(document.images).map(i => [i.complete, i.naturalWidth, i.naturalHeight])")
-    assert len(images) == 4 and all(ok and w > 200 and h > 200 for ok, w, h in images)
+    assert len(images) == 5 and all(ok and w > 200 and h > 200 for ok, w, h in images)
+    # it opens on its verdicts: the counts and the forest plot on the first screen
+    assert browser_page.locator("h2").first.inner_text() == "Verdicts"
+    forest = browser_page.locator("#dashboard img").bounding_box()
+    assert forest is not None and forest["y"] < 1000 and forest["height"] > 100
+    assert "inconclusive" in browser_page.locator("#dashboard .counts").inner_text()
     assert browser_page.locator("table").count() == 4  # Tables 1 and 6, comparisons, claims
     assert browser_page.locator("td b").count() >= 2  # bold cells render as bold
     shot = tmp_path / "screenshot.png"

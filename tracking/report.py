@@ -21,6 +21,7 @@ from pathlib import Path
 from preforl.catalog import get_spec
 from preforl.errors import PreforlError
 from tracking import schema
+from tracking.dashboard import FOREST, dashboard_html, dashboard_markdown, forest_plot
 from tracking.figures import sigma_effect, training_curves
 from tracking.inference.calibration import rule_coverage
 from tracking.inference.comparisons import Comparison, build_comparisons
@@ -47,6 +48,7 @@ from tracking.render import (
     write_table_csv,
 )
 from tracking.results import LoadedRuns, load_runs
+from tracking.results_page import FINDINGS, write_results_page
 from tracking.search_report import add_search_sections
 from tracking.tables import TABLES, Table, build_tables
 
@@ -62,6 +64,7 @@ class Report:
     runs: LoadedRuns
     claims: list[ClaimRow] = field(default_factory=list)
     coverage: Coverage = field(default_factory=dict)  # the rule's, measured on these runs
+    forest: Path | None = None  # every claim row's effect and interval (the first screen)
 
     @property
     def markdown(self) -> Path:
@@ -100,6 +103,7 @@ def build_report(tracking_uri: str, experiments: list[str], out: str | Path, *,
     claims = build_claims(runs.results)
     report.claims = claims.rows
     report.coverage = rule_coverage(claims.contrasts)
+    report.forest = forest_plot(report.claims, out / FOREST)
     report.figures += claim_figures(claims.contrasts, out)
     write_claims_csv(report.claims, out / "claims.csv")
     for table in report.tables:
@@ -110,6 +114,8 @@ def build_report(tracking_uri: str, experiments: list[str], out: str | Path, *,
     report.markdown.write_text(_markdown(report, title, tracking_uri))
     report.html.write_text(_html(report, title, tracking_uri))
     add_search_sections(client, runs, out, report.markdown, report.html)  # search sweeps' section
+    if (out / FINDINGS).exists():  # a results folder: its README from the findings and this
+        write_results_page(report, client)
     if log_to_mlflow:
         for run_id in runs.parent_run_ids:
             MlflowLogger(client, run_id).log_artifact(out, schema.ARTIFACT_REPORT)
@@ -134,7 +140,8 @@ def _summary(report: Report, tracking_uri: str) -> list[str]:
 
 
 def _markdown(report: Report, title: str, tracking_uri: str) -> str:
-    parts = [f"# {title}", "", *_summary(report, tracking_uri), "", f"Cells: {LEGEND}.", "",
+    parts = [f"# {title}", "", "## Verdicts", "", dashboard_markdown(report.claims, report.forest),
+             "", *_summary(report, tracking_uri), "", f"Cells: {LEGEND}.", "",
              "## Claims: the paper's claims and our verdicts", "",
              claims_markdown(report.claims, report.coverage), "", "CSV: `claims.csv`.", ""]
     for table in report.tables:
@@ -150,7 +157,9 @@ def _markdown(report: Report, title: str, tracking_uri: str) -> str:
 
 
 def _html(report: Report, title: str, tracking_uri: str) -> str:
-    body = [f"<h1>{html.escape(title)}</h1>",
+    forest = ("" if report.forest is None else
+              inline_png(report.forest, "every claim row's effect and 95% interval"))
+    body = [f"<h1>{html.escape(title)}</h1>", dashboard_html(report.claims, forest),
             *(f"<p>{inline_html(line)}</p>" for line in _summary(report, tracking_uri)),
             f'<p class="legend">Cells: {html.escape(LEGEND)}.</p>',
             "<h2>Claims: the paper's claims and our verdicts</h2>",
@@ -166,9 +175,12 @@ def _html(report: Report, title: str, tracking_uri: str) -> str:
     for caption, path in report.figures:
         body += [f"<h2>{html.escape(caption)}</h2>", inline_png(path, caption)]
     return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
-            f"<title>{html.escape(title)}</title><style>{STYLE}{CLAIMS_STYLE}</style></head>"
+            f"<title>{html.escape(title)}</title><style>{STYLE}{CLAIMS_STYLE}{_BADGES}</style></head>"
             f"<body>{''.join(body)}</body></html>\n")
 
+
+_BADGES = (".badge { color: white; padding: 2px 8px; margin-right: 6px; border-radius: 4px; "
+           "font-weight: bold; } #dashboard img { max-width: 100%; }")
 
 _COMPARISON_NOTE = (
     "Interquartile mean of the final scores pooled over tasks and seeds, with a 95% stratified "

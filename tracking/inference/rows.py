@@ -57,6 +57,7 @@ class ClaimRow:
     data: str = ""  # one demonstration set for every seed, or one per seed
     unit: str = ""  # aggregate rows: what the pooled 0-100 means
     holm: str = ""  # the decision under Holm's adjustment over the report's rows
+    suite: str = ""  # the runs' suite (the claim's, or a variant of it)
     tasks: tuple[str, ...] = ()  # the tasks the row pools (a task's row: that one)
     sides: tuple[tuple[str, ...], tuple[str, ...]] = ((), ())  # the values of A and of B
 
@@ -145,7 +146,7 @@ def _rows(contrast: Contrast, confidence: float) -> list[ClaimRow]:
         rows.append(ClaimRow(claim, comparison, f"{len(tasks)} tasks", MEAN_OVER_TASKS,
                              contrast.setting.text(_seeds_text(a, b)), differs, threshold, effect,
                              verdict, method=method, data=data(tasks), unit=scale.unit,
-                             tasks=tuple(pool), sides=sides))
+                             suite=contrast.setting.suite, tasks=tuple(pool), sides=sides))
     if claim.per_task or len(tasks) == 1:
         for task in tasks:
             effect, method = per_task[task]
@@ -155,7 +156,7 @@ def _rows(contrast: Contrast, confidence: float) -> list[ClaimRow]:
                 contrast.setting.text(f"seeds {len(a[task])}/{len(b[task])}"), differs,
                 threshold, effect, verdict, _paper_effect(claim, contrast, task),
                 method=method if verdict.has_verdict else "", data=data([task]),
-                tasks=(task,), sides=sides))
+                suite=contrast.setting.suite, tasks=(task,), sides=sides))
     return rows
 
 
