@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import cast
 
-from preforl.algorithms import ALGORITHMS
+from preforl.algorithms import ALGORITHMS, get_algorithm, hyperparameters
 from preforl.catalog import PROFILES, SUITES
 from preforl.config import at_least, field_help, parse_assignments
 from preforl.errors import ConfigError, PreforlError
@@ -21,8 +21,9 @@ __all__ = ["main"]
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
     try:
+        args = _parser(_algo_help(argv)).parse_args(argv)
         return cast(int, args.command(args))
     except PreforlError as error:
         print(f"error: {error}", file=sys.stderr)
@@ -47,7 +48,8 @@ def _train(args: argparse.Namespace) -> int:
     set_threads(args.threads)
     result = train_run(suite, args.task, config, out, device=args.device,
                        progress=not args.no_progress)
-    print(json.dumps({"out": str(out), "eval": result["eval"]}))
+    rule = {"success_rule": result["success_rule"]} if result["success_rule"] else {}
+    print(json.dumps({"out": str(out), **rule, "eval": result["eval"]}))
     return 0
 
 
@@ -73,21 +75,53 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 def _suites(args: argparse.Namespace) -> int:
     for suite in SUITES.values():
-        print(f"{suite.name} {len(suite.tasks)} {' '.join(suite.tasks)}")
+        if suite.dataset_tasks:
+            print(f"{suite.name} any: the id of a Minari dataset on this machine (`minari list "
+                  f"local`; MINARI_DATASETS_PATH)")
+        else:
+            print(f"{suite.name} {len(suite.tasks)} {' '.join(suite.tasks)}")
     return 0
 
 
-def _parser() -> argparse.ArgumentParser:
+def _algo_help(argv: list[str]) -> str:
+    """The ``train --help`` lines of the own hyperparameters of the command line's ``--algo``,
+    read before the parser that documents them is built (a bad reference fails here)."""
+    algo = _given_algo(argv) if argv[:1] == ["train"] else None
+    if algo is None:
+        return ("an algorithm's own hyperparameters (Algorithm.Hyperparameters) are --set "
+                "names too:\n  train --algo NAME --help lists them")
+    own = hyperparameters(get_algorithm(algo))
+    if not own:
+        return f"--algo {algo} has no hyperparameters of its own"
+    return f"hyperparameters of --algo {algo}, for --set:\n" + "\n".join(
+        f"  {f.name:<17}{f.metadata.get('help', '')} ({type(f.default).__name__}, default "
+        f"{f.default})" for f in own)
+
+
+def _given_algo(argv: list[str]) -> str | None:
+    for i, arg in enumerate(argv):
+        if arg.startswith("--algo="):
+            return arg.partition("=")[2]
+        if arg == "--algo" and i + 1 < len(argv):
+            return argv[i + 1]
+    return None
+
+
+def _parser(algo_help: str) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m preforl", description=__doc__)
     commands = parser.add_subparsers(required=True, metavar="COMMAND")
 
     train = commands.add_parser("train", help="train, evaluate and write DIR/result.json",
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog="hyperparameters for --set:\n" + "\n".join(
-                                    f"  {name:<17}{text}" for name, text in field_help().items()))
+                                    f"  {name:<17}{text}" for name, text in field_help().items())
+                                + f"\n\n{algo_help}")
     train.add_argument("--suite", required=True, help=f"one of {', '.join(SUITES)}")
     train.add_argument("--task", required=True, help="a task of the suite (see `suites`)")
-    train.add_argument("--algo", default="preforl", help=" | ".join(ALGORITHMS))
+    train.add_argument("--algo", default="preforl",
+                       help=f"{' | '.join(ALGORITHMS)}, an installed algorithm's name (entry "
+                            f"points of group preforl.algorithms) or MODULE:CLASS, e.g. "
+                            f"my_pkg.my_module:MyAlgo (its folder on PYTHONPATH)")
     train.add_argument("--seed", type=at_least(0), default=0)
     train.add_argument("--profile", default="paper", choices=PROFILES)
     train.add_argument("--set", action="extend", nargs="+", default=[], metavar="NAME=VALUE",

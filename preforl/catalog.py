@@ -11,11 +11,14 @@ CPU-sized variant for laptops and CI, named as such because it differs from the 
 network, fewer steps and evaluation episodes). MetaWorld also has the paper's image setting
 (Table 4): ``--set obs=image`` selects its image profiles (paper: Table 11 with the ResNet-50
 encoder; quick: the small conv encoder).
+
+The ``minari`` suite has no task list: its tasks are the ids of Minari datasets on this machine
+(``dataset_tasks``), any of them, so its task check asks whether the dataset is on disk.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -63,6 +66,9 @@ class SuiteSpec:
     # (0, 100), goals per episode's floor 0; a claim's verdict needs runs away from a bound
     # (tracking.inference.verdicts)
     score_bounds: tuple[float | None, float | None] = (None, None)
+    # tasks are the ids of local Minari datasets, any of them (``tasks`` is empty): a task is
+    # valid where its dataset is on disk
+    dataset_tasks: bool = False
 
     def profile_values(self, profile: str, obs: str = "state") -> Mapping[str, Any]:
         """The hyperparameters ``profile`` gives a run with ``obs`` observations (the image
@@ -81,10 +87,32 @@ class SuiteSpec:
                              f"available for: {with_images}")
 
     def check_task(self, task: str) -> None:
-        if task not in self.tasks:
+        """Refuses a task outside the suite's list; for ``dataset_tasks``, a dataset id that is
+        not on disk (Minari's storage is imported only then, so the report never loads it)."""
+        if self.dataset_tasks:
+            from preforl.data.minari_store import dataset_exists, missing_dataset_error
+
+            if not dataset_exists(task):
+                raise missing_dataset_error(task, None)
+        elif task not in self.tasks:
             raise SuiteError(
                 f"unknown task {task!r} for suite {self.name}; valid tasks: {', '.join(self.tasks)}"
             )
+
+    def listed_tasks(self) -> tuple[str, ...]:
+        """The suite's tasks, for a sweep's default or a campaign's ``all``; a suite of any
+        local dataset has no list, so it asks for the ids."""
+        if self.dataset_tasks:
+            raise SuiteError(f"suite {self.name} trains on any local Minari dataset, so it has no "
+                             f"task list: name the dataset ids (--tasks ID[,ID...]; `minari list "
+                             f"local` shows those on disk)")
+        return self.tasks
+
+    def in_task_order(self, tasks: Iterable[str]) -> list[str]:
+        """``tasks`` (once each) in the suite's order, those outside its list (dataset ids of a
+        ``dataset_tasks`` suite) after them, sorted."""
+        given = set(tasks)
+        return [t for t in self.tasks if t in given] + sorted(given - set(self.tasks))
 
 
 _METAWORLD_PAPER = {  # Table 11 on state observations (the paper's images: _METAWORLD_IMAGE_PAPER)
@@ -144,6 +172,11 @@ _SPARSE_MUJOCO_QUICK = {  # CPU-sized: Table 14's loss settings on a smaller net
 # episodes, common for AntMaze in offline RL (a success %'s std error is then <= 5 points).
 _ANTMAZE_PAPER = {**_SPARSE_MUJOCO_PAPER, "eval_episodes": 100}
 _ANTMAZE_QUICK = {**_SPARSE_MUJOCO_QUICK}
+# Any local Minari dataset: the paper has no setting for it. Our choice: Table 14's generic
+# settings (the action operator, k 100 in a window of 200 steps, batch 64), as for AntMaze; the
+# network's input and output sizes are the dataset's spaces (the policy is built from the data).
+_MINARI_PAPER = {**_SPARSE_MUJOCO_PAPER}
+_MINARI_QUICK = {**_SPARSE_MUJOCO_QUICK}
 
 SUITES: dict[str, SuiteSpec] = {spec.name: spec for spec in (
     SuiteSpec(
@@ -188,6 +221,13 @@ SUITES: dict[str, SuiteSpec] = {spec.name: spec for spec in (
         score_label="success rate (%)",
         profiles={"paper": _ANTMAZE_PAPER, "quick": _ANTMAZE_QUICK}, stop_on_success=True,
         eval_envs=50, score_bounds=(0.0, 100.0),
+    ),
+    SuiteSpec(
+        name="minari", tasks=(), dataset_tasks=True,
+        headline="success % under the dataset's D+ rule (success infos at any step, else a "
+                 "return threshold; the rule of each dataset is named below)",
+        score_label="success rate (%)",
+        profiles={"paper": _MINARI_PAPER, "quick": _MINARI_QUICK}, score_bounds=(0.0, 100.0),
     ),
 )}
 

@@ -1,7 +1,9 @@
 """The run configuration: one frozen dataclass, one documented field per hyperparameter.
 
 Field names are the public hyperparameter names, used the same in ``--set name=value``, Ray
-search spaces and MLflow params. The paper's per-suite values live in ``preforl.suites``.
+search spaces and MLflow params. The paper's per-suite values live in ``preforl.suites``. An
+algorithm may declare hyperparameters of its own (``Algorithm.Hyperparameters``): their values
+are ``algo_params``, and their names are used like the fields' (``from_values``, ``to_params``).
 """
 
 from __future__ import annotations
@@ -35,7 +37,9 @@ def _doc(text: str, default: Any) -> Any:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    algo: str = _doc("preforl | bc | cpl (cpl contrasts D+ with D- segments)", "preforl")
+    algo: str = _doc("preforl | bc | cpl (cpl contrasts D+ with D- segments), an installed "
+                     "algorithm's entry-point name, or MODULE:CLASS (see preforl.algorithms)",
+                     "preforl")
     sigma: float = _doc("action noise std as a fraction of the action range (0.01 = 1%)", 0.01)
     lam: float = _doc("contrastive bias λ in (0, 1] that down-weights negatives (eq. 3)", 0.5)
     k: int = _doc("representative segment length", 100)
@@ -79,6 +83,15 @@ class TrainConfig:
     checkpoint_every: int = _doc("gradient steps between checkpoints (0 = only at the end)", 1000)
     precision: str = _doc("fp32 | bf16 (autocast; loss and log-probs stay fp32) | auto (bf16 "
                           "where the device has bf16 matmul kernels, else fp32)", "fp32")
+    # The algorithm's own hyperparameters: an instance of its ``Hyperparameters`` (None where
+    # it declares none), its defaults unless given. Not a --set name itself: its fields are.
+    algo_params: Any = None
+    success_return: float | None = _doc(
+        "suite minari: D+ = episodes whose return is above this (the dataset's success infos "
+        "are then not used); unset (nan) = its infos[\"success\"|\"is_success\"], else its "
+        "75th-percentile return", None)
+    eval_env: str = _doc("suite minari: the registered gymnasium id to evaluate in (\"\" = the "
+                         "environment the dataset records)", "")
 
     def __post_init__(self) -> None:
         checks = [
@@ -126,6 +139,8 @@ class TrainConfig:
              f"checkpoint_every must be >= 0, got {self.checkpoint_every}"),
             (self.precision in PRECISIONS,
              f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}"),
+            (self.success_return is None or math.isfinite(self.success_return),
+             f"success_return must be a finite number (nan: unset), got {self.success_return}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -133,7 +148,16 @@ class TrainConfig:
         # The registry's algorithms are typed against this module, so it is read here.
         from preforl.algorithms import get_algorithm
 
-        get_algorithm(self.algo)
+        declared = get_algorithm(self.algo).Hyperparameters
+        if declared is None:
+            if self.algo_params is not None:
+                raise ConfigError(f"algo {self.algo} declares no hyperparameters of its own, "
+                                  f"got algo_params={self.algo_params!r}")
+        elif self.algo_params is None:  # TrainConfig(algo=...): the algorithm's defaults
+            object.__setattr__(self, "algo_params", declared())  # frozen: set once, here
+        elif not isinstance(self.algo_params, declared):
+            raise ConfigError(f"algo_params of algo {self.algo} must be its Hyperparameters, got "
+                              f"{self.algo_params!r}; build the config with from_values")
 
     @property
     def data_seed(self) -> int:
@@ -149,35 +173,65 @@ class TrainConfig:
         return dataclasses.replace(self, **changes)
 
     def to_params(self) -> dict[str, Any]:
-        """Flat, printable values (hidden as '1024,1024', ratio inf as 'inf') for trackers."""
+        """Flat, printable values (hidden as '1024,1024', ratio inf as 'inf') for trackers; the
+        algorithm's own hyperparameters beside the fields, under their own names."""
         params = dataclasses.asdict(self)
+        params.update(params.pop("algo_params") or {})
         params["hidden"] = ",".join(str(h) for h in self.hidden)
         params["ratio"] = "inf" if self.ratio == math.inf else int(self.ratio)
         return params
 
     @classmethod
     def from_values(cls, values: Mapping[str, Any]) -> TrainConfig:
-        """Builds a config from typed or string values (as from ``--set`` or ``to_params``)."""
-        unknown = sorted(set(values) - set(field_names()))
+        """Builds a config from typed or string values (as from ``--set`` or ``to_params``),
+        the algorithm's own hyperparameters among them (parsed to their defaults' types)."""
+        from preforl.algorithms import get_algorithm, hyperparameters
+
+        algo = str(values.get("algo", _defaults()["algo"]))
+        algorithm = get_algorithm(algo)
+        own = {f.name: f.default for f in hyperparameters(algorithm)}
+        unknown = sorted(set(values) - set(field_names()) - set(own))
         if unknown:
             raise ConfigError(
                 f"unknown hyperparameter {', '.join(unknown)}; valid names: "
-                f"{', '.join(field_names())}"
+                f"{', '.join(field_names() + list(own))}"
             )
-        return cls(**{name: parse_value(name, value) for name, value in values.items()})
+        mine = {name: parse_value(name, value) for name, value in values.items() if name not in own}
+        if algorithm.Hyperparameters is None:
+            return cls(**mine)
+        try:
+            algo_params = algorithm.Hyperparameters(**{
+                name: parse_value(name, value, default=own[name])
+                for name, value in values.items() if name in own})
+        except ConfigError:
+            raise
+        except (TypeError, ValueError) as error:  # its checks, raising other than ConfigError
+            raise ConfigError(f"algo {algo}: {error}") from None
+        return cls(**mine, algo_params=algo_params)
 
 
 def field_names() -> list[str]:
-    return [f.name for f in dataclasses.fields(TrainConfig)]
+    """The ``--set`` names of ``TrainConfig`` (an algorithm may add its own: ``from_values``)."""
+    return list(field_help())
 
 
 def field_help() -> dict[str, str]:
-    return {f.name: f.metadata["help"] for f in dataclasses.fields(TrainConfig)}
+    return {f.name: f.metadata["help"] for f in dataclasses.fields(TrainConfig)
+            if f.name != "algo_params"}
 
 
-def parse_value(name: str, value: Any) -> Any:
-    """Converts a string (or an already typed value) to the field's type."""
-    default = getattr(TrainConfig(), name)
+def _defaults() -> dict[str, Any]:
+    return {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+
+
+def parse_value(name: str, value: Any, *, default: Any = dataclasses.MISSING) -> Any:
+    """Converts a string (or an already typed value) to the type of ``default``, by default
+    the field ``name``'s. A name TrainConfig lacks is left as given: an algorithm's own
+    hyperparameter, which ``from_values`` parses once it knows the algorithm."""
+    if default is dataclasses.MISSING:
+        if name not in _defaults():
+            return value
+        default = _defaults()[name]
     if not isinstance(value, str):
         return tuple(int(h) for h in value) if name == "hidden" else value
     try:
@@ -188,6 +242,9 @@ def parse_value(name: str, value: Any) -> Any:
         if name == "dataset_seed":  # an integer or a word: __post_init__ says which words
             text = value.strip()
             return int(text) if text.lstrip("-").isdigit() else text
+        if name == "success_return":  # a number, or unset
+            text = value.strip().lower()
+            return None if text in ("", "nan", "none") else float(text)
         if isinstance(default, bool):
             flag = value.strip().lower()
             if flag not in ("1", "true", "yes", "0", "false", "no"):
@@ -198,7 +255,8 @@ def parse_value(name: str, value: Any) -> Any:
         if isinstance(default, float):
             return float(value)
     except ValueError:
-        raise ConfigError(f"{name}={value!r} is not a valid {type(default).__name__}") from None
+        kind = "number" if name == "success_return" else type(default).__name__
+        raise ConfigError(f"{name}={value!r} is not a valid {kind}") from None
     return value
 
 

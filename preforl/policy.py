@@ -28,7 +28,7 @@ import torch
 from torch import nn
 
 from preforl.encoders import build_encoder
-from preforl.resnet import load_imagenet_weights
+from preforl.resnet import load_imagenet_weights, needs_imagenet_weights
 
 if TYPE_CHECKING:
     from preforl.config import TrainConfig
@@ -109,7 +109,7 @@ def build_policy(config: TrainConfig, dataset: TrajectoryDataset) -> MLPPolicy:
         encoder=config.encoder if image else None,
         image_size=dataset.images.shape[1] if image and dataset.images is not None else 84,
     )
-    if image and config.encoder == "resnet50" and config.pretrained:
+    if needs_imagenet_weights(config):
         assert policy.encoder is not None
         load_imagenet_weights(policy.encoder.trunk)
     return policy

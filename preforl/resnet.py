@@ -10,23 +10,30 @@ bottleneck (torchvision's "v1.5"). The adaptive pool takes any input size; 84x84
 
 Weights are looked up, in order, at ``$PREFORL_RESNET50_WEIGHTS`` and at torchvision's cache,
 ``$TORCH_HOME/hub/checkpoints/resnet50-11ad3fa6.pth`` (``TORCH_HOME`` defaults to
-``~/.cache/torch``). A missing file is an error that says where to get it; random
+``~/.cache/torch``). A missing file is an error that says where to get it, and so is a file
+that is not that checkpoint (an interrupted download, a page saved in its place): one line
+naming the file and the fix, at every command that reads it, never torch's traceback. Random
 initialisation is only ever an explicit choice (``pretrained=false``).
 """
 
 from __future__ import annotations
 
 import os
+import pickle
+import warnings
 from pathlib import Path
-from typing import cast
+from typing import TYPE_CHECKING, cast
 
 import torch
 from torch import nn
 
 from preforl.errors import PreforlError
 
+if TYPE_CHECKING:
+    from preforl.config import TrainConfig
+
 __all__ = ["Bottleneck", "FEATURES", "ResNet50", "WEIGHTS_ENV", "WEIGHTS_FILE",
-           "load_imagenet_weights", "weights_path"]
+           "load_imagenet_weights", "needs_imagenet_weights", "weights_path"]
 
 WEIGHTS_FILE = "resnet50-11ad3fa6.pth"
 WEIGHTS_URL = f"https://download.pytorch.org/models/{WEIGHTS_FILE}"
@@ -99,18 +106,31 @@ def weights_path() -> Path:
     return Path(torch.hub.get_dir()) / "checkpoints" / WEIGHTS_FILE
 
 
+def needs_imagenet_weights(config: TrainConfig) -> bool:
+    """Whether ``config``'s policy starts from the ImageNet weights (``load_imagenet_weights``)."""
+    return config.obs == "image" and config.encoder == "resnet50" and config.pretrained
+
+
 def load_imagenet_weights(model: ResNet50, path: str | Path | None = None) -> Path:
     """Loads torchvision's ImageNet state dict into ``model`` strictly, without ``fc``; returns
-    the file read. A missing file raises ``PreforlError`` naming it and the download."""
+    the file read. A missing file, or one torch cannot read as a checkpoint, raises
+    ``PreforlError`` naming it and the fix."""
     path = Path(path) if path is not None else weights_path()
+    download = (f"download {WEIGHTS_URL} to that path (e.g. curl -L --create-dirs -o {path} "
+                f"{WEIGHTS_URL}), or point {WEIGHTS_ENV} at a copy of {WEIGHTS_FILE}")
     if not path.is_file():
-        raise PreforlError(
-            f"ResNet-50 ImageNet weights not found at {path}. Download {WEIGHTS_URL} to that "
-            f"path (e.g. curl -L --create-dirs -o {path} {WEIGHTS_URL}), or point {WEIGHTS_ENV} "
-            f"at a copy of {WEIGHTS_FILE}; to train from random weights instead, set "
-            f"pretrained=false"
-        )
-    state = torch.load(path, map_location="cpu", weights_only=True)
+        raise PreforlError(f"ResNet-50 ImageNet weights not found at {path}: {download}; to "
+                           f"train from random weights instead, set pretrained=false")
+    try:
+        with warnings.catch_warnings():  # a file that is no checkpoint: its pickle protocol
+            warnings.simplefilter("ignore")
+            state = torch.load(path, map_location="cpu", weights_only=True)
+    # a truncated checkpoint: RuntimeError (its zip has no directory) or EOFError (empty);
+    # any other file: UnpicklingError
+    except (RuntimeError, EOFError, pickle.UnpicklingError) as error:
+        reason = str(error).strip().partition("\n")[0].partition(". ")[0] or type(error).__name__
+        raise PreforlError(f"{path} ({path.stat().st_size} bytes) is not a checkpoint ({reason}): "
+                           f"an interrupted download? Delete it and {download}") from None
     state = {name: value for name, value in state.items() if not name.startswith("fc.")}
     model.load_state_dict(state, strict=True)
     return path

@@ -2,7 +2,8 @@
 
 Shared by ``python -m preforl train`` and the sweep service's trainable. The run directory
 holds ``checkpoint.pt`` (resumed automatically when present), ``metrics.jsonl`` and
-``result.json``.
+``result.json``, which records the algorithm's ``algo_path`` and ``algo_digest``
+(``preforl.algorithms.provenance``) beside the config.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from typing import Any
 
 import torch
 
-from preforl.algorithms import get_algorithm
+from preforl.algorithms import get_algorithm, provenance
 from preforl.config import TrainConfig
 from preforl.data.trajectories import TrajectoryDataset
 from preforl.errors import PreforlError
@@ -53,7 +54,8 @@ def load_dataset(suite: Suite, task: str, *, collect_missing: bool = True,
     """The task's dataset, a generated suite's the one collected with base seed ``seed``
     (``TrainConfig.data_seed``), generated (and cached) if missing. An ``algo`` that contrasts
     failures gets the suite's ``failures_dataset`` where it has one (e.g. relabelled
-    failures); ``obs="image"`` the suite's image dataset."""
+    failures); ``obs="image"`` the suite's image dataset. ``suite``: as the run uses it, its
+    dataset options bound (``Suite.with_options``)."""
     suite = suite.for_obs(obs)
     if suite.collect is not None and collect_missing:
         suite.collect(task, seed=seed)  # returns at once when the dataset is cached
@@ -64,7 +66,8 @@ def load_dataset(suite: Suite, task: str, *, collect_missing: bool = True,
 
 def evaluator(suite: Suite, task: str, config: TrainConfig, executor: Executor | None = None,
               jobs: int = 1) -> Callable[[MLPPolicy], dict[str, float]]:
-    """``policy -> eval metrics`` for the trainer: the suite's score on fixed episode seeds."""
+    """``policy -> eval metrics`` for the trainer: the suite's score on fixed episode seeds
+    (``suite`` as the run uses it: ``Suite.with_options(config)``)."""
     suite = suite.for_obs(config.obs)
     seeds = suite.eval_seeds(task, config.seed, config.eval_episodes)
     make_env = suite.env_factory(task)
@@ -93,8 +96,8 @@ def train_run(
 ) -> dict[str, Any]:
     """Trains (resuming from ``out/checkpoint.pt`` if there is one), evaluates, writes and
     returns ``result.json``'s content."""
-    suite.check_task(task)
-    suite.check_dataset_seed(config)
+    suite.check_run(task, config)
+    suite = suite.with_options(config)
     device = resolve_device(device)  # a missing GPU fails before any data is made
     out = prepare_output_dir(out)
     finished = out / RESULT
@@ -117,8 +120,11 @@ def train_run(
                                f"--out or delete the directory to start over") from None
         resume_step = trainer.step
     trainer.logger = logger or JsonlLogger(out / "metrics.jsonl", resume_from=resume_step)
-    trainer.logger.log_params({**config.to_params(), "dataset_id": dataset.dataset_id,
-                               "suite": suite.name, "task": task})
+    algorithm = provenance(config.algo)  # which code this run trains with
+    trainer.logger.log_params({**config.to_params(), **algorithm,
+                               "dataset_id": dataset.dataset_id,
+                               "success_rule": dataset.success_rule, "suite": suite.name,
+                               "task": task})
     executor = executor or LocalExecutor(trainer.device)  # in-process: the trainer's device
     evaluate = (evaluator(suite, task, trainer.config, executor, eval_jobs)  # precision resolved
                 if config.eval_episodes else None)
@@ -127,7 +133,9 @@ def train_run(
         "suite": suite.name,
         "task": task,
         "dataset_id": dataset.dataset_id,
+        "success_rule": dataset.success_rule,  # which rule made D+ ("": the suite's own)
         "config": config.to_params(),
+        **algorithm,
         "steps": trainer.step,
         "resumed_from": resume_step,
         "seconds": time.perf_counter() - started,
@@ -153,10 +161,10 @@ def evaluate_saved_run(run_dir: str | Path, *, episodes: int | None = None,
         raise PreforlError(f"{run_dir} holds no finished run ({RESULT} and {CHECKPOINT_NAME}); pass "
                            f"the --out directory of a `train` run")
     result = json.loads((run_dir / RESULT).read_text())
-    suite = get_suite(result["suite"])
     config = TrainConfig.from_values(result["config"])
     if episodes is not None:
         config = config.replace(eval_episodes=episodes)
+    suite = get_suite(result["suite"]).with_options(config)
     state = read_checkpoint(run_dir / CHECKPOINT_NAME)
     policy = MLPPolicy(**state["policy_init"])
     policy.load_state_dict(state["policy"])

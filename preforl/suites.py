@@ -5,6 +5,10 @@ evaluation environments and scoring.
 is asked for, so a MetaWorld run never loads gymnasium-robotics, and the report none of them.
 A suite with an image setting (MetaWorld, ``--set obs=image``) has an ``image`` variant: a
 suite of the same name whose dataset, evaluation env and profiles are the image ones.
+
+The minari suite trains on any local Minari dataset (``preforl.data.minari_any``): what its
+datasets are judged and evaluated by depends on two of the run's options (``success_return``,
+``eval_env``), so a run uses the suite ``with_options(config)`` gives, those options bound.
 """
 
 from __future__ import annotations
@@ -48,6 +52,12 @@ class Suite(SuiteSpec):
     # the task's evaluation env built without its dataset (from the env id's registered spec),
     # for wall-time calibration; None: ``env_factory`` needs no dataset
     probe_env: Callable[[str], Callable[[], gym.Env]] | None = None
+    # this suite with a run's dataset options bound (minari: success_return, eval_env); None:
+    # the suite takes none
+    bind: Callable[[TrainConfig], Suite] | None = None
+    # task -> refuses, before a run starts, data the run could not train or be evaluated on
+    # (minari: spaces, evaluation env, an empty D+ or D-); None: loading says it, early enough
+    check_data: Callable[[str], None] | None = None
 
     def for_obs(self, obs: str) -> Suite:
         """This suite for ``obs`` (``state`` | ``image``)."""
@@ -77,7 +87,35 @@ class Suite(SuiteSpec):
         obs = str(values.get("obs", "state")).strip()
         config = TrainConfig.from_values({**self.profile_values(profile, obs), **values})
         self.check_dataset_seed(config)
+        self.check_dataset_options(config)
         return config
+
+    def with_options(self, config: TrainConfig) -> Suite:
+        """This suite as a run with ``config`` uses it: its dataset options bound (``bind``);
+        the suite itself where it takes none."""
+        return self.bind(config) if self.bind else self
+
+    def check_run(self, task: str, config: TrainConfig) -> None:
+        """Refuses, before anything starts, a run of ``task`` with ``config`` that could not
+        go through: the task, the config's dataset seed and options, and the task's data
+        (``check_data``) under them."""
+        self.check_task(task)
+        self.check_dataset_seed(config)
+        self.check_dataset_options(config)
+        bound = self.with_options(config)
+        if bound.check_data is not None:
+            bound.check_data(task)
+
+    def check_dataset_options(self, config: TrainConfig) -> None:
+        """Refuses ``success_return`` and ``eval_env`` on a suite that takes no dataset options:
+        those suites have their own D+ rule and evaluation env."""
+        given = [f"{name}={value}" for name, value in (("success_return", config.success_return),
+                                                        ("eval_env", config.eval_env))
+                 if value not in (None, "")]
+        if given and self.bind is None:
+            raise ConfigError(f"{' and '.join(given)}: for suite minari (any local Minari "
+                              f"dataset); suite {self.name} has its own D+ rule and evaluation "
+                              f"environment: drop it")
 
     def check_dataset_seed(self, config: TrainConfig) -> None:
         """Refuses a ``dataset_seed`` other than 0 where the datasets are published: there is
@@ -202,6 +240,21 @@ def _antmaze(spec: SuiteSpec) -> Suite:
     )
 
 
+def _minari(spec: SuiteSpec, success_return: float | None = None, eval_env: str = "") -> Suite:
+    """The minari suite with these dataset options (unset: each dataset's own rule and env)."""
+    from preforl.data import minari_any
+
+    return Suite(
+        **_spec_fields(spec),
+        load_dataset=lambda task, seed: minari_any.load(task, success_return),
+        env_factory=lambda task: minari_any.env_factory(task, success_return, eval_env),
+        score=lambda task, records: minari_any.score(task, records, success_return),
+        published_ids=lambda task: [task],
+        bind=lambda config: _minari(spec, config.success_return, config.eval_env),
+        check_data=lambda task: minari_any.check(task, success_return, eval_env),
+    )
+
+
 def _registered_env(env_id: str) -> Callable[[], gym.Env]:
     from preforl.data import d4rl
 
@@ -210,5 +263,5 @@ def _registered_env(env_id: str) -> Callable[[], gym.Env]:
 
 _RUNTIMES: dict[str, Callable[[SuiteSpec], Suite]] = {
     "metaworld": _metaworld, "metaworld-full-demos": _metaworld_full_demos, "maze2d": _maze2d,
-    "adroit": _adroit, "sparse-mujoco": _sparse_mujoco, "antmaze": _antmaze,
+    "adroit": _adroit, "sparse-mujoco": _sparse_mujoco, "antmaze": _antmaze, "minari": _minari,
 }

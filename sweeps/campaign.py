@@ -13,7 +13,7 @@ A campaign file::
     [[sweep]]
     name = "table4"     # the experiment is CAMPAIGN-NAME
     suite = "metaworld"
-    tasks = ["door-open", "hammer"]   # or "all"; default: the sweep's default
+    tasks = ["door-open", "hammer"]   # or "all"; default: the sweep's default (minari: ids)
     algos = ["preforl", "bc"]
     ablation = "none"
     set = { policy = "gaussian" }     # --set name=value
@@ -43,7 +43,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from preforl.catalog import get_spec
+from preforl.catalog import SuiteSpec, get_spec
 from preforl.errors import ConfigError, PreforlError
 
 if TYPE_CHECKING:
@@ -158,11 +158,7 @@ def _argv(options: dict[str, Any]) -> list[str]:
     argv = ["--suite", suite.name]
     tasks = options.get("tasks")
     if tasks is not None:
-        tasks = list(suite.tasks) if tasks == "all" else _strings("tasks", tasks)
-        for task in tasks:
-            if task not in suite.tasks:
-                raise ConfigError(f"key tasks: unknown task {task!r} for suite "
-                                  f"{suite.name}; valid tasks: {', '.join(suite.tasks)}")
+        tasks = _tasks(suite, tasks)
         argv += ["--tasks", ",".join(tasks)]
     if "algos" in options:
         argv += ["--algos", ",".join(_strings("algos", options["algos"]))]
@@ -222,6 +218,19 @@ def _search_argv(options: dict[str, Any]) -> list[str]:
     for name, dist in space.items():
         argv += ["--space", f"{name}={dist}"]
     return argv
+
+
+def _tasks(suite: SuiteSpec, value: Any) -> list[str]:
+    """A sweep's ``tasks``: "all" (the suite's list) or the names of tasks of the suite (for
+    minari, of datasets on disk)."""
+    tasks = None if value == "all" else _strings("tasks", value)
+    try:
+        tasks = list(suite.listed_tasks()) if tasks is None else tasks
+        for task in tasks:
+            suite.check_task(task)
+    except PreforlError as error:
+        raise ConfigError(f"key tasks: {error}") from None
+    return tasks
 
 
 def _strings(key: str, value: Any) -> list[str]:

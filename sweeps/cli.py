@@ -48,8 +48,10 @@ def parser(kind: type[argparse.ArgumentParser] = argparse.ArgumentParser
     p.add_argument("--dry-run", action="store_true",
                    help="print the trials, their count and an estimated wall time; run nothing")
     p.add_argument("--tasks", help="comma-separated tasks (default: all; quick: a few)")
-    p.add_argument("--algos", help="comma-separated of preforl,bc,cpl (default: preforl,bc; "
-                                   "preforl for ablations)")
+    p.add_argument("--algos", help="comma-separated of preforl,bc,cpl, installed algorithms' "
+                                   "entry-point names and MODULE:CLASS paths (default: "
+                                   "preforl,bc; preforl for ablations); on a cluster, an "
+                                   "algorithm's package must be installed on every node")
     p.add_argument("--ablation", default="none", choices=ABLATIONS,
                    help="the paper's grid to sweep (none = the suite's main table)")
     p.add_argument("--seeds", type=int, help="seeds per setting (default: paper 5, quick 2)")
@@ -87,4 +89,8 @@ def parser(kind: type[argparse.ArgumentParser] = argparse.ArgumentParser
     add_search_arguments(p)  # --search, --space, --num-samples, ...: sweeps/search.py
     p.add_argument("--tensorboard", action="store_true",
                    help="also write TensorBoard event files in each trial's folder")
+    p.add_argument("--verbose", action="store_true",
+                   help="Tune's own output on the terminal (its trial table, every result) "
+                        "instead of a line per trial when it changes; without it, that output "
+                        "goes to STORAGE/EXPERIMENT/driver.log")
     return p

@@ -1,5 +1,6 @@
-"""What a sweep says about itself: its MLflow parent run's description, the trial table's
-columns while it runs, the results table it prints at the end, and its report (written, and
+"""What a sweep says about itself: its first line (its trials and the wall time they should
+take), its MLflow parent run's description, the trial table's columns while it runs, the
+results table it prints at the end with what the table means, and its report (written, and
 the command that rebuilds it)."""
 
 from __future__ import annotations
@@ -21,8 +22,15 @@ if TYPE_CHECKING:
     from sweeps.mlflow_callback import MlflowSweepCallback
     from sweeps.run import SweepPlan
 
-__all__ = ["TABLE_METRICS", "CampaignContext", "format_table", "rebuild_command",
-           "sweep_callback", "sweep_description", "table_parameters", "write_report"]
+__all__ = ["CAMPAIGN_RESULTS", "TABLE_METRICS", "CampaignContext", "format_table",
+           "rebuild_command", "start_line", "sweep_callback", "sweep_description",
+           "table_notes", "table_parameters", "write_report"]
+
+# the campaign's report, where the quick profile's comparisons are made at scale
+CAMPAIGN_RESULTS = Path(__file__).resolve().parents[1] / "results" / "cpu" / "README.md"
+# the calibration sources of sweeps/estimate.py, as the first line names them
+_SOURCES = {"observed": "finished trials of their kind", "kin": "finished trials of kin kinds",
+            "cached": "cached probes"}
 
 
 @dataclass(frozen=True)
@@ -111,6 +119,59 @@ def format_table(rows: list[tuple[TrialSpec, dict[str, Any], Any]]) -> str:
         cell = "{:.1f} ± {:.1f}".format(*mean_std(done)) if done else "—"
         lines.append(f"| {task} | {algo} | {setting or '-'} | {cell} | {len(done)}/{len(scores)} |")
     return "\n".join(lines)
+
+
+def table_notes(rows: list[tuple[TrialSpec, dict[str, Any], Any]], suite: str) -> list[str]:
+    """What ``format_table``'s table means, printed under it: what a cell is, and each task
+    where every finished run scored within ``BOUND_MARGIN`` of the score's bound (on the
+    claims' scale, ``tracking/inference/scales.py``), where the table cannot tell the
+    settings apart (the claims give no verdict there: ``tracking/inference/verdicts.py``)."""
+    from tracking.inference.scales import scale_of
+    from tracking.inference.verdicts import BOUND_MARGIN
+
+    scale = scale_of(suite)
+    scores: dict[str, list[float]] = defaultdict(list)
+    for spec, metrics, error in rows:
+        if error is None and metrics.get(schema.SCORE) is not None:
+            scores[spec.task] += scale.normalize(spec.task, [float(metrics[schema.SCORE])])
+    low, high = scale.bounds
+    at_bound = {"maximum": (high, [task for task, values in scores.items() if high is not None
+                                   and min(values) >= high - BOUND_MARGIN]),
+                "minimum": (low, [task for task, values in scores.items() if low is not None
+                                  and max(values) <= low + BOUND_MARGIN])}
+    notes = [f"Each cell: the final {schema.SCORE} of a setting's trials, mean ± std over its "
+             f"seeds; seeds: the trials that finished / all."]
+    for name, (bound, tasks) in at_bound.items():
+        if tasks:
+            notes.append(
+                f"{', '.join(sorted(tasks))}: every run scored within {BOUND_MARGIN:g} points of "
+                f"the score's {name} {bound:g}, so {'these tasks tell' if len(tasks) > 1 else 'it tells'}"
+                f" nothing about which setting is better (the claims give no verdict at a "
+                f"bound); the comparisons that do are the campaign's, in {CAMPAIGN_RESULTS}")
+    return notes
+
+
+def start_line(plan: SweepPlan, args: argparse.Namespace, cpus: int) -> str:
+    """The sweep's first line: its trials and the wall time they should take on ``cpus`` CPUs,
+    as ``--dry-run`` estimates it (``sweeps/estimate.py``) but from what this machine knows
+    already (finished trials, cached probes): a kind of trial it knows nothing of would need
+    a probe, seconds each before the first trial starts, so then the line has no estimate and
+    says how to get one."""
+    from sweeps.estimate import NotCalibrated, estimate_plans, hours_text
+
+    count = len(plan.trials)
+    head = f"sweep {plan.state_name}: {count} trial{'s' if count != 1 else ''}"
+    try:
+        estimate = estimate_plans([plan], cpus_per_trial=args.cpus_per_trial,
+                                  eval_workers=args.eval_workers, num_cpus=cpus, measure=False)
+    except NotCalibrated:
+        return (f"{head}; no time estimate: a kind of its trials has neither run nor been "
+                f"probed on this machine (the same command with --dry-run probes it)")
+    sources = ", ".join(f"{n} from {_SOURCES[name]}" for name, n in estimate.sources.items())
+    return (f"{head}, {min(estimate.parallel, count)} at a time: about "
+            f"{hours_text(estimate.wall_s)} "
+            f"{'for all of them, those finished before included ' if args.resume else ''}"
+            f"(estimated on this machine: {sources})")
 
 
 def write_report(tracking_uri: str, experiments: list[str], out: Path) -> None:

@@ -45,7 +45,8 @@ from preforl.trainer import Trainer
 if TYPE_CHECKING:
     from sweeps.run import SweepPlan
 
-__all__ = ["Calibration", "Estimate", "calibrate", "estimate_plans", "hours_text", "record_trial"]
+__all__ = ["Calibration", "Estimate", "NotCalibrated", "calibrate", "estimate_plans", "hours_text",
+           "record_trial"]
 
 TRIAL_START_S = 10.0  # an allowance for a trial's start: Ray worker, imports, dataset load
 _PROBE_STEPS = 20  # env steps timed per calibration episode
@@ -64,9 +65,15 @@ class Calibration:
     source: str = "measured"
 
 
-def calibrate(suite: Suite, task: str, config: TrainConfig, threads: int) -> Calibration:
+class NotCalibrated(LookupError):
+    """A trial kind whose figures only a probe measured now would give (``measure=False``)."""
+
+
+def calibrate(suite: Suite, task: str, config: TrainConfig, threads: int,
+              measure: bool = True) -> Calibration:
     """One trial kind's figures: from its finished trials on this machine, else a cached probe,
-    else a probe measured now (and cached)."""
+    else a probe measured now (and cached); not ``measure``: ``NotCalibrated`` instead of a
+    probe (a sweep's start estimates from what is known, in no time)."""
     cache = _read_cache()
     key = _key(suite, task, config, threads)
     observed = cache.get(key, {}).get("observed", {})
@@ -76,7 +83,7 @@ def calibrate(suite: Suite, task: str, config: TrainConfig, threads: int) -> Cal
     step, episode = _kin(cache, key)
     if step is not None and episode is not None:
         return Calibration(step, episode, 0.0, "kin")
-    probe = _probe(suite, task, config, threads, cache.get(key, {}), key)
+    probe = _probe(suite, task, config, threads, cache.get(key, {}), key, measure)
     if step is None and episode is None:
         return probe
     return Calibration(probe.step_seconds if step is None else step,  # labelled as the probe
@@ -107,11 +114,15 @@ def _kin(cache: dict[str, Any], key: str) -> tuple[float | None, float | None]:
 
 
 def _probe(suite: Suite, task: str, config: TrainConfig, threads: int, entry: dict[str, Any],
-           key: str) -> Calibration:
-    """The kind's probe: cached in ``entry``, else measured now and cached under ``key``."""
+           key: str, measure: bool) -> Calibration:
+    """The kind's probe: cached in ``entry``, else measured now (if ``measure``) and cached
+    under ``key``. A ResNet-50 probe starts from random weights: a step costs the same as
+    from ImageNet's, and a plan needs no weights file."""
     if all(name in entry for name in _PROBE):
         return Calibration(entry["step_seconds"], entry["episode_seconds"], entry["load"],
                            "cached")
+    if not measure:
+        raise NotCalibrated(key)
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
@@ -129,8 +140,8 @@ def _probe(suite: Suite, task: str, config: TrainConfig, threads: int, entry: di
                                     failures=20 if config.algo == "cpl" or "state" in
                                     config.operators else 0,
                                     images=config.obs == "image")
-        trainer = Trainer.create(config.replace(eval_episodes=0, steps=10**6), dataset,
-                                 device="cpu")
+        trainer = Trainer.create(config.replace(eval_episodes=0, steps=10**6, pretrained=False),
+                                 dataset, device="cpu")
         step = _time(trainer.train_step, minimum=3, seconds=1.0)
         envs = 2 if config.obs == "image" else suite.eval_envs
         probe = functools.partial(_time_limited, make_env, _PROBE_STEPS)
@@ -209,7 +220,9 @@ class Estimate:
 
 
 def estimate_plans(plans: Sequence[SweepPlan], *, cpus_per_trial: int, eval_workers: int,
-                   num_cpus: int | None) -> Estimate:
+                   num_cpus: int | None, measure: bool = True) -> Estimate:
+    """The plans' wall time on ``num_cpus`` CPUs (default: this machine's); not ``measure``:
+    ``NotCalibrated`` where a trial kind would need a probe (``calibrate``)."""
     cpus = num_cpus or os.cpu_count() or 1
     threads = cpus_per_trial + eval_workers
     estimate = Estimate(trials=0, parallel=max(1, cpus // threads), train_s=0.0, eval_s=0.0,
@@ -217,7 +230,8 @@ def estimate_plans(plans: Sequence[SweepPlan], *, cpus_per_trial: int, eval_work
     for plan in plans:
         for trial in plan.trials:
             config = trial.config(plan.suite)
-            calibration = calibrate(plan.suite.for_obs(config.obs), trial.task, config, threads)
+            calibration = calibrate(plan.suite.for_obs(config.obs).with_options(config),
+                                    trial.task, config, threads, measure)
             estimate.sources[calibration.source] = estimate.sources.get(calibration.source, 0) + 1
             estimate.max_load = max(estimate.max_load, calibration.load)
             interval = max(1, config.eval_every or config.steps)

@@ -30,7 +30,7 @@ from preforl.suites import get_suite
 from preforl.trainer import Trainer
 from sweeps.search import GroupSpec
 from sweeps.space import TrialSpec
-from sweeps.trainable import checkpoint_folder
+from sweeps.trainable import algorithm_on_worker, checkpoint_folder
 from tracking import schema
 from tracking.objective import group_score
 
@@ -67,6 +67,7 @@ class GroupRun:
         for spec in specs:
             suite = get_suite(spec.suite)
             config = spec.config(suite)
+            suite = suite.with_options(config)  # minari: the D+ rule and evaluation env it sets
             where = (spec.task, config.algo, config.obs, config.data_seed)
             if where not in self.datasets:  # one per task and base seed: shared by the seeds
                 self.datasets[where] = load_dataset(suite, spec.task, algo=config.algo,
@@ -147,6 +148,7 @@ def train_group(trial: dict[str, Any]) -> None:
     from sweeps.executor import RayExecutor
 
     group = GroupSpec.from_dict(trial["group"])
+    algorithm = algorithm_on_worker(group.algo)  # before the configs, which resolve it too
     specs = group.members(group.params(trial))
     eval_workers = int(trial["eval_workers"])
     torch.set_num_threads(max(1, int(trial["cpus"]) + eval_workers))
@@ -160,7 +162,7 @@ def train_group(trial: dict[str, Any]) -> None:
             run.load(Path(folder))
     context = ray.get_runtime_context()
     info: dict[str, Any] = {
-        "node_id": context.get_node_id(), "device": str(run.members[0].trainer.device),
+        **algorithm, "node_id": context.get_node_id(), "device": str(run.members[0].trainer.device),
         "trained_precision": run.members[0].trainer.config.precision,
         "gpu_ids": ",".join(str(g) for g in context.get_accelerator_ids().get("GPU", []))}
     datasets = {m.spec.key: m.dataset.dataset_id for m in run.members}
@@ -172,6 +174,7 @@ def train_group(trial: dict[str, Any]) -> None:
         for member in run.members:
             key = member.spec.key
             members[key] = {**metrics[key], "dataset_id": datasets[key],
+                            "success_rule": member.dataset.success_rule,
                             "history": run.drain_history(key)}
             if digests:
                 members[key]["dataset_digest"] = digests[datasets[key]]

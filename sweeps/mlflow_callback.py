@@ -4,7 +4,9 @@ Only the driver writes, so a sqlite store never sees concurrent writers and work
 access to the tracking server. Runs are found again by tag after a driver restart
 (``--resume``), so each trial ends with exactly one child run, and each metric with one point
 per step (``MlflowLogger.log_history``: a trial resumed after a killed driver reports again the
-steps since Tune last saved its state, which the run already holds).
+steps since Tune last saved its state, which the run already holds). A trial's run starts when
+Tune starts the trial and ends when Tune sees it end (the times taken then, not when a queued
+write is sent), so its Duration in the MLflow UI is the trial's.
 
 Tune resumes a sweep with the callback it pickled when the sweep started; unpickled inside
 ``restoring`` it takes the resuming driver's settings (tracking URI, report folder, archive),
@@ -118,14 +120,17 @@ class MlflowSweepCallback(tune.Callback):
                 self._parent.set_tags({schema.DESCRIPTION: self.description})
         return self._parent
 
-    def child(self, trial: tune.experiment.Trial, reopen: bool = True) -> MlflowLogger:
-        """The trial's run, found again (set back to RUNNING unless not ``reopen``) or made."""
+    def child(self, trial: tune.experiment.Trial, reopen: bool = True,
+              start_time: int | None = None) -> MlflowLogger:
+        """The trial's run, found again (set back to RUNNING unless not ``reopen``) or made,
+        started at ``start_time`` (ms; default now)."""
         if trial.trial_id not in self._runs:
             spec = TrialSpec(**trial.config["spec"])
             parent = self.parent
             run = find_or_create_run(
                 parent.client, self._experiment_id, key_tag=schema.TRIAL_KEY, key=spec.key,
                 run_name=spec.key, parent_run_id=parent.run_id, reopen=reopen,
+                start_time=start_time,
                 tags={**schema.trial_tags(suite=spec.suite, task=spec.task, algo=spec.algo,
                                           ablation=spec.ablation, seed=spec.seed,
                                           profile=spec.profile, swept=spec.swept,
@@ -140,16 +145,19 @@ class MlflowSweepCallback(tune.Callback):
               total_num_samples: int | None = None, **info: Any) -> None:
         self.parent  # noqa: B018  (fail before the first trial if tracking is unusable)
 
+    def on_trial_start(self, iteration: int, trials: list, trial, **info) -> None:
+        self._outbox.put(partial(self._open_child, trial, True, _now_ms()))
+
     def on_trial_result(self, iteration: int, trials: list, trial, result: dict, **info) -> None:
-        self._outbox.put(partial(self._log_result, trial, result, int(time.time() * 1000)))
+        self._outbox.put(partial(self._log_result, trial, result, _now_ms()))
 
     def on_trial_complete(self, iteration: int, trials: list, trial, **info) -> None:
-        self._outbox.put(partial(self._log_completion, trial, trial.checkpoint))
+        self._outbox.put(partial(self._log_completion, trial, trial.checkpoint, _now_ms()))
         if self.archive is not None:
             self._outbox.put(self._archive_progress)
 
     def on_trial_error(self, iteration: int, trials: list, trial, **info) -> None:
-        self._outbox.put(partial(self._log_error, trial, error_text(trial)))
+        self._outbox.put(partial(self._log_error, trial, error_text(trial), _now_ms()))
 
     def on_step_end(self, iteration: int, trials: list, **info: Any) -> None:
         self._outbox.flush()  # retries writes queued during an outage
@@ -158,8 +166,9 @@ class MlflowSweepCallback(tune.Callback):
         self._outbox.put(lambda: self.parent.finish("FINISHED"))
         self._outbox.drain(self.outage_timeout)
 
-    def _open_child(self, trial: tune.experiment.Trial) -> None:
-        self.child(trial, reopen=False)
+    def _open_child(self, trial: tune.experiment.Trial, reopen: bool,
+                    start_time: int | None) -> None:
+        self.child(trial, reopen, start_time)
 
     def reconcile(self, results: Iterable[Any]) -> None:
         """Completes the MLflow record of a resumed sweep from Ray's storage: for each trial
@@ -175,24 +184,29 @@ class MlflowSweepCallback(tune.Callback):
                 trial_id=rows[-1]["trial_id"], config=result.config or rows[-1]["config"],
                 checkpoint=result.checkpoint, last_result=result.metrics or rows[-1],
                 error_file=Path(result.path) / "error.txt")
-            # its status as it was (the namespace has the Trial attributes child() reads)
-            self._outbox.put(partial(self._open_child, cast(tune.experiment.Trial, trial)))
+            # its status as it was (the namespace has the Trial attributes child() reads), a
+            # run made now started when the trial did: its first report less the time it took
+            first, last = rows[0], rows[-1]
+            self._outbox.put(partial(
+                self._open_child, cast(tune.experiment.Trial, trial), False,
+                int((first.get("timestamp", 0) - first.get("time_total_s", 0)) * 1000)))
             for row in rows:
                 self._outbox.put(partial(self._log_result, trial, row,
                                          int(row.get("timestamp", 0) * 1000)))
-            self._outbox.put(partial(self._log_end, trial, result.error is not None))
+            self._outbox.put(partial(self._log_end, trial, result.error is not None,
+                                     int(last.get("timestamp", 0) * 1000)))
         self._outbox.put(lambda: self.parent.finish("FINISHED"))  # found again: RUNNING
         self._outbox.drain(self.outage_timeout)
 
-    def _log_end(self, trial, failed: bool) -> None:
-        """The trial's end as Tune saw it, unless its run shows it already."""
+    def _log_end(self, trial, failed: bool, end_time: int) -> None:
+        """The trial's end as Tune saw it (at ``end_time``), unless its run shows it already."""
         run = self.child(trial)
         status = run.client.get_run(run.run_id).info.status
         if failed and status != "FAILED":
-            self._log_error(trial, error_text(trial))
+            self._log_error(trial, error_text(trial), end_time)
         elif not failed and (status != "FINISHED" or not run.client.list_artifacts(
                 run.run_id, schema.ARTIFACT_CHECKPOINT)):
-            self._log_completion(trial, trial.checkpoint)
+            self._log_completion(trial, trial.checkpoint, end_time)
 
     def _log_result(self, trial, result: dict, timestamp: int) -> None:
         run = self.child(trial)
@@ -202,12 +216,12 @@ class MlflowSweepCallback(tune.Callback):
             run.log_dataset(result["dataset_id"], result["dataset_digest"], result["dataset_id"])
         run.set_tags({k: result[k] for k in schema.RUN_INFO if k in result})
 
-    def _log_completion(self, trial, checkpoint: tune.Checkpoint | None) -> None:
+    def _log_completion(self, trial, checkpoint: tune.Checkpoint | None, end_time: int) -> None:
         run = self.child(trial)
         if checkpoint is not None:
             with tempfile.TemporaryDirectory() as folder:
                 run.log_artifact(checkpoint.to_directory(folder), schema.ARTIFACT_CHECKPOINT)
-        run.finish("FINISHED")
+        run.finish("FINISHED", end_time)
 
     def _archive_progress(self) -> None:
         from tracking.archive import export_experiment
@@ -219,10 +233,15 @@ class MlflowSweepCallback(tune.Callback):
             log.warning("could not write the archive of %s in %s (%s)", self.experiment,
                         self.archive, error)
 
-    def _log_error(self, trial, error: str) -> None:
+    def _log_error(self, trial, error: str, end_time: int) -> None:
         run = self.child(trial)
         run.set_tags({schema.ERROR: error})
-        run.finish("FAILED")
+        run.finish("FAILED", end_time)
+
+
+def _now_ms() -> int:
+    """Now, as MLflow keeps times: milliseconds since the epoch."""
+    return int(time.time() * 1000)
 
 
 def stored_reports(path: Path) -> list[dict[str, Any]]:

@@ -19,7 +19,7 @@ from sweeps.space import TrialSpec
 from tracking.mlflow_logger import DEFAULT_TRACKING_URI, make_client
 
 __all__ = ["check_datasets", "check_reachable", "checked_tracking_uri", "generated_datasets",
-           "ray_address", "start_ray", "tracking_uri_of", "writable_folder"]
+           "ray_address", "start_ray", "tracking_uri_of", "worker_logs", "writable_folder"]
 
 
 def ray_address(args: argparse.Namespace) -> str | None:
@@ -79,6 +79,16 @@ def writable_folder(path: str | Path, option: str) -> Path:
 
 
 def start_ray(address: str | None, num_cpus: int | None) -> None:
+    """Joins the cluster at ``address``, or starts a local Ray of ``num_cpus`` CPUs.
+
+    What the trials' processes print stays off the terminal: a cluster's is sent to this
+    driver, which writes it to the sweep's ``driver.log`` while Tune runs
+    (``sweeps.live.driver_log``); a local Ray's stays in its worker log files on this
+    machine (``worker_logs``). A local Ray also starts no idle workers ahead of the first
+    task (``prestart_worker_first_driver``): the raylet stops them seconds later as idle, and
+    one stopped in mid-start printed ``SIGABRT`` / ``Fatal Python error: Aborted`` for
+    nothing. Failed trials still reach the user through Tune (their errors travel with the
+    results; ``sweeps/outcome.py`` prints them)."""
     import ray
 
     if ray.is_initialized():
@@ -88,11 +98,21 @@ def start_ray(address: str | None, num_cpus: int | None) -> None:
             check_reachable(address)
             ray.init(address=address, log_to_driver=True)
         else:
-            ray.init(num_cpus=num_cpus, include_dashboard=False)
+            ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False,
+                     _system_config={"prestart_worker_first_driver": False})
     except (ConnectionError, RuntimeError, ValueError) as error:
         raise PreforlError(f"cannot connect to the Ray cluster at {address!r} ({error}); check "
                            f"--address/RAY_ADDRESS (ray status shows a running cluster's "
                            f"address) or omit it to start a local Ray") from None
+
+
+def worker_logs() -> str:
+    """The folder of the local Ray's log files, where its workers' stdout and stderr go
+    (``worker-*.out``, ``worker-*.err``)."""
+    import ray
+
+    # ignore: private, but no public API names the session's folder
+    return str(ray._private.worker._global_node.get_logs_dir_path())  # type: ignore[attr-defined]
 
 
 def check_reachable(address: str) -> None:

@@ -9,15 +9,17 @@ checked before Ray starts a trial.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
+import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from preforl.algorithms import ALGORITHMS  # noqa: E402
+from preforl.algorithms import get_algorithm  # noqa: E402
 from preforl.config import parse_assignments  # noqa: E402
 from preforl.errors import ConfigError, PreforlError  # noqa: E402
 from preforl.suites import Suite, get_suite  # noqa: E402
@@ -26,7 +28,9 @@ from sweeps.describe import (  # noqa: E402
     TABLE_METRICS,
     CampaignContext,
     format_table,
+    start_line,
     sweep_callback,
+    table_notes,
     table_parameters,
     write_report,
 )
@@ -38,6 +42,7 @@ from sweeps.preflight import (  # noqa: E402
     ray_address,
     start_ray,
     tracking_uri_of,
+    worker_logs,
     writable_folder,
 )
 from sweeps.search import (  # noqa: E402
@@ -102,12 +107,11 @@ class SweepPlan:
 def plan_sweep(args: argparse.Namespace) -> SweepPlan:
     suite = get_suite(args.suite)
     tasks = (args.tasks.split(",") if args.tasks else
-             list(QUICK_TASKS.get(suite.name, suite.tasks[:2])) if args.profile == "quick"
-             else list(suite.tasks))
+             list(QUICK_TASKS.get(suite.name, suite.listed_tasks()[:2])) if args.profile == "quick"
+             else list(suite.listed_tasks()))  # minari has no list: it asks for --tasks
     algos = (args.algos or ("preforl,bc" if args.ablation == "none" else "preforl")).split(",")
-    unknown = [a for a in algos if a not in ALGORITHMS]
-    if unknown:
-        raise ConfigError(f"unknown algo {', '.join(unknown)}; valid: {', '.join(ALGORITHMS)}")
+    for algo in algos:  # a built-in, an entry point or MODULE:CLASS; a bad one fails here
+        get_algorithm(algo)
     if args.search != "grid" and args.until_decided:
         raise ConfigError("--until-decided adds seeds to a grid's compared settings; a search "
                           "(--search) picks configurations instead: drop one of them")
@@ -234,7 +238,7 @@ def run_campaign(args: argparse.Namespace, trainable: Any = None) -> int:
         except PreforlError as error:
             raise ConfigError(f"{campaign.path}: sweep {sweep.name!r}: {error}") from None
         for name in ("num_cpus", "cpus_per_trial", "eval_workers", "gpus_per_trial",
-                     "max_failures", "address", "tracking_uri", "storage", "dry_run"):
+                     "max_failures", "address", "tracking_uri", "storage", "dry_run", "verbose"):
             setattr(sweep_args, name, getattr(args, name))
         runs.append((sweep, sweep_args, plan))
     storage = Path(args.storage or "runs/ray").expanduser().resolve()
@@ -337,7 +341,9 @@ def _left_to_run(plans: list[SweepPlan], finished: list[str], archive: CampaignA
 def _dry_run(args: argparse.Namespace, plans: list[SweepPlan], campaign: str | None = None
              ) -> int:
     """Prints the trials, their count, the generated datasets not made yet and an estimated
-    wall time on this machine; starts no Ray and no trial."""
+    wall time on this machine; starts no Ray and no trial. What the trials need that this
+    machine lacks (published datasets, the ResNet-50 weights) is a warning: a plan needs
+    neither (``_need_warnings``)."""
     from preforl.data.minari_store import dataset_exists, datasets_root
     from sweeps.estimate import estimate_plans, hours_text
 
@@ -367,14 +373,42 @@ def _dry_run(args: argparse.Namespace, plans: list[SweepPlan], campaign: str | N
         for did in missing:
             print(f"  {did}")
     print(estimate.summary())
+    for warning in _need_warnings(plans):
+        print(f"warning: {warning}", file=sys.stderr)
     return 0
+
+
+def _need_warnings(plans: list[SweepPlan]) -> list[str]:
+    """What the plans' trials need and this machine lacks, each as the real run says it: the
+    published datasets not on disk (``check_datasets``, where a local Ray's run stops; a
+    cluster's nodes need them instead), and ImageNet's ResNet-50 weights where a trial starts
+    from them, missing or not a checkpoint (where each such trial fails; the estimate's probes
+    use random weights, which cost the same)."""
+    from preforl.resnet import ResNet50, load_imagenet_weights, needs_imagenet_weights
+
+    warnings = []
+    try:
+        check_datasets((plan.suite, plan.tasks) for plan in plans)
+    except PreforlError as error:
+        warnings.append(str(error))
+    if any(needs_imagenet_weights(trial.config(plan.suite)) for plan in plans
+           for trial in plan.trials):
+        try:
+            load_imagenet_weights(ResNet50())
+        except PreforlError as error:
+            warnings.append(f"the trials will need ImageNet's ResNet-50 weights (this plan's "
+                            f"probes used random ones): {error}")
+    return warnings
 
 
 def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: Path,
           tracking_uri: str, trainable: Any,
           campaign: CampaignContext | None = None) -> int:
     """Runs the sweep's trials on Tune, then prints its table, where its runs are and its
-    report. ``campaign``: the campaign it belongs to."""
+    report. ``campaign``: the campaign it belongs to. The terminal shows the sweep's first
+    line (its estimated wall time), then a live line per trial when it changes; Tune's own
+    output goes to ``driver.log`` in the sweep's Ray folder (``sweeps/live.py``), unless
+    ``--verbose``."""
     if plan.search is not None:  # --search random|optuna: sweeps/search_tune.py
         from sweeps.search_tune import tune_search
 
@@ -384,6 +418,7 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
     from ray.tune.logger import CSVLoggerCallback, JsonLoggerCallback, TBXLoggerCallback
 
     from sweeps.executor import trial_resources
+    from sweeps.live import LiveView, driver_log
     from sweeps.trainable import train_trial
 
     resources = trial_resources(args.cpus_per_trial, args.gpus_per_trial, args.eval_workers)
@@ -407,29 +442,42 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
         loggers.append(TBXLoggerCallback())
     reporter = tune.CLIReporter(metric_columns=TABLE_METRICS,
                                 parameter_columns=table_parameters(trials))
-    resumed = args.resume and tune_state_saved(storage / name)
-    if resumed:
-        put_trials_in_plan_order(storage / name, [t.key for t in trials])
-        with callback.restoring():  # the restored callbacks log where this command says
-            tuner = tune.Tuner.restore(str(storage / name), runnable,
-                                       resume_unfinished=True, resume_errored=True)
-    else:  # a new sweep, or one whose driver was killed before Tune saved its state
-        space = {"spec": tune.grid_search([t.as_dict() for t in trials]),
-                 "cpus": args.cpus_per_trial, "eval_workers": args.eval_workers}
-        tuner = tune.Tuner(
-            runnable, param_space=space,
-            tune_config=tune.TuneConfig(
-                trial_name_creator=lambda trial: trial.config["spec"]["key"],
-                trial_dirname_creator=lambda trial: trial.config["spec"]["key"],
-                # a trial's process runs the next trial of its resources: its start (torch,
-                # MuJoCo, Ray imports: about 9 s here) is paid once, not per trial
-                reuse_actors=True),
-            run_config=tune.RunConfig(
-                name=name, storage_path=str(storage), callbacks=[callback, *loggers],
-                progress_reporter=reporter,
-                failure_config=tune.FailureConfig(max_failures=args.max_failures),
-                checkpoint_config=tune.CheckpointConfig(num_to_keep=2)))
-    grid = tuner.fit()
+    live = LiveView(trials, {t.key: t.config(plan.suite).steps for t in trials})
+    print(start_line(plan, args, int(available.get("CPU", 1))), flush=True)
+    log = None if args.verbose else storage / name / "driver.log"
+    quiet: contextlib.AbstractContextManager[None] = contextlib.nullcontext()
+    if log is not None:
+        print(f"Tune's full output (its trial table, every result, errors' tracebacks): {log}",
+              flush=True)
+        # what the trials' processes print: a cluster's comes to the driver, a local Ray's
+        # stays in its worker logs
+        workers = "" if ray_address(args) else f"; the trials' own output is in {worker_logs()}"
+        quiet = driver_log(log, f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} driver "
+                                f"{os.getpid()}: {' '.join(sys.argv)}{workers}\n")
+    with quiet:
+        resumed = args.resume and tune_state_saved(storage / name)
+        if resumed:
+            put_trials_in_plan_order(storage / name, [t.key for t in trials])
+            with callback.restoring():  # the restored callbacks log where this command says
+                tuner = tune.Tuner.restore(str(storage / name), runnable,
+                                           resume_unfinished=True, resume_errored=True)
+        else:  # a new sweep, or one whose driver was killed before Tune saved its state
+            space = {"spec": tune.grid_search([t.as_dict() for t in trials]),
+                     "cpus": args.cpus_per_trial, "eval_workers": args.eval_workers}
+            tuner = tune.Tuner(
+                runnable, param_space=space,
+                tune_config=tune.TuneConfig(
+                    trial_name_creator=lambda trial: trial.config["spec"]["key"],
+                    trial_dirname_creator=lambda trial: trial.config["spec"]["key"],
+                    # a trial's process runs the next trial of its resources: its start
+                    # (torch, MuJoCo, Ray imports: about 9 s here) is paid once, not per trial
+                    reuse_actors=True),
+                run_config=tune.RunConfig(
+                    name=name, storage_path=str(storage),
+                    callbacks=[callback, live, *loggers], progress_reporter=reporter,
+                    failure_config=tune.FailureConfig(max_failures=args.max_failures),
+                    checkpoint_config=tune.CheckpointConfig(num_to_keep=2)))
+        grid = tuner.fit()
     results = [grid[i] for i in range(len(grid))]
     if resumed:  # what a driver killed before lost, from Ray's storage
         callback.reconcile(results)
@@ -440,8 +488,9 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
                 else TrialSpec(**result.config["spec"]))
         if spec is not None:
             rows.append((spec, result.metrics or {}, result.error))
-    print(format_table(rows))
-    print(f"\n{ui_lines(tracking_uri, [experiment])}\nRay results: {storage / name}")
+    print("\n".join([format_table(rows), *table_notes(rows, plan.suite.name)]))
+    print(f"\n{ui_lines(tracking_uri, [experiment])}\nRay results: {storage / name}"
+          + ("" if log is None else f" (Tune's full output: {log})"))
     write_report(tracking_uri, [experiment], report_dir)
     return sweep_exit_code(storage / name,
                            [(spec.key, error) for spec, _, error in rows if error is not None])

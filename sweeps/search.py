@@ -35,7 +35,7 @@ from preforl.config import at_least, parse_assignments
 from preforl.errors import ConfigError
 from preforl.suites import Suite
 from sweeps.search_space import Dist, coerce, parse_space
-from sweeps.space import TrialSpec, show_value
+from sweeps.space import TrialSpec, key_part, show_value
 from tracking.objective import STATISTICS
 
 __all__ = ["SCHEDULERS", "SEARCHES", "SEARCH_ABLATION", "GroupSpec", "SearchPlan",
@@ -93,7 +93,7 @@ class GroupSpec:
         """One run per task and seed, in the order the trial trains them."""
         typed = self.typed(params)
         shown, digest = self._shown(params), self.digest(params)
-        return [TrialSpec(f"{self.suite}-{task}-{self.algo}-{shown}-{digest}-seed{seed}",
+        return [TrialSpec(f"{self.suite}-{key_part(task)}-{self.algo}-{shown}-{digest}-seed{seed}",
                           self.suite, task, self.algo, seed, self.profile, SEARCH_ABLATION,
                           dict(typed), {**self.fixed, **typed, "algo": self.algo, "seed": seed})
                 for task in self.tasks for seed in range(self.seeds)]
@@ -229,6 +229,8 @@ def plan_search(args: argparse.Namespace, suite: Suite, tasks: list[str], algos:
             raise ConfigError(f"{name} is both searched (--space) and fixed with --set; drop one")
     algo = algos[0]
     base = suite.config(args.profile, **fixed, algo=algo)  # a bad --set fails here
+    for task in tasks:  # and data the fixed values cannot train on (minari: D+, env)
+        suite.check_run(task, base)
     fixed = {name: getattr(base, name) for name in fixed}  # typed
     for dist in space.values():
         _check_probes(suite, args.profile, {**fixed, "algo": algo}, dist,
@@ -274,6 +276,7 @@ def planned_runs(plan: SearchPlan) -> list[TrialSpec]:
     members = group.members(first)
     runs = list(members) if plan.first_point else []
     for n in range(1 if plan.first_point else 0, plan.num_samples):
-        runs += [TrialSpec(f"{group.suite}-{spec.task}-{group.algo}-search{n}-seed{spec.seed}",
+        runs += [TrialSpec(f"{group.suite}-{key_part(spec.task)}-{group.algo}-search{n}-"
+                           f"seed{spec.seed}",
                            *list(spec.as_dict().values())[1:]) for spec in members]
     return runs

@@ -72,6 +72,10 @@ class SearchMlflowCallback(MlflowSweepCallback):
         group = GroupSpec.from_dict(trial.config["group"])
         return group.members(group.params(trial.config))
 
+    def on_trial_start(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        """Nothing: a configuration's member runs are made at its first report (``member``),
+        not as a grid's trial run is (a search trial is no one run)."""
+
     def on_trial_complete(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
         step = (trial.last_result or {}).get("step")
         self._outbox.put(partial(self._log_group_completion, trial, trial.checkpoint, step))

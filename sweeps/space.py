@@ -1,9 +1,10 @@
 """Search spaces: the paper's ablation grids, expanded into one trial spec per run.
 
 Every trial is crossed over tasks x algos x grid values x seeds, and named from those values
-(``metaworld-door-open-preforl-sigma=0.02-seed1``), never randomly, so that a resumed sweep and
-MLflow find the same trial again. Every trial's config is built (and so validated) here, before
-Ray starts anything.
+(``metaworld-door-open-preforl-sigma=0.02-seed1``; a Minari dataset id's ``/`` as ``.``: names are
+folder names), never randomly, so that a resumed sweep and MLflow find the same trial again.
+Every trial's config is built, and it and the task's data are validated (``Suite.check_run``),
+here, before Ray starts anything.
 
 Trials are listed (and so run) task by task, and within a task seed by seed, every grid value
 and algo of a seed next to each other: a sweep stopped part-way leaves each compared setting of
@@ -23,7 +24,7 @@ from preforl.errors import ConfigError
 from preforl.suites import Suite
 
 __all__ = ["ABLATIONS", "DEFAULT_SEEDS", "GRIDS", "QUICK_TASKS", "TrialSpec", "ablation_grid",
-           "expand_trials", "parse_grids", "show_value"]
+           "expand_trials", "key_part", "parse_grids", "show_value"]
 
 ABLATIONS = ("none", "sigma", "lambda", "k", "ratio")
 _SIGMA_METAWORLD = (0.005, 0.01, 0.02, 0.03, 0.05, 0.08)  # Figure 4 left: 0.5% ... 8%
@@ -119,12 +120,19 @@ def expand_trials(
         swept = dict(zip(names, combo, strict=True))
         values = {**fixed, **swept, "algo": algo, "seed": seed}
         shown = "-".join(f"{n}={show_value(swept[n])}" for n in varying)
-        key = "-".join(part for part in (suite.name, task, algo, shown, f"seed{seed}") if part)
+        key = "-".join(part for part in (suite.name, key_part(task), algo, shown, f"seed{seed}")
+                       if part)
         spec = TrialSpec(key, suite.name, task, algo, seed, profile, ablation,
                          {n: swept[n] for n in varying}, values)
-        spec.config(suite)  # validates every value before anything starts
+        suite.check_run(task, spec.config(suite))  # every value and the data, before anything
         trials.append(spec)
     return trials
+
+
+def key_part(task: str) -> str:
+    """``task`` as trial names show it: a Minari dataset id's ``/`` as ``.`` (a trial's name is
+    its folder's in Ray's storage)."""
+    return task.replace("/", ".")
 
 
 def show_value(value: Any, float_format: str = "g") -> str:

@@ -6,7 +6,8 @@ checkpoint, so a retried or resumed trial continues from its last report, not fr
 train metrics logged in between travel with the report as ``history`` (the driver's MLflow
 callback logs each point with its own step). A trial that ends adds its own training and
 evaluation seconds to this machine's calibration cache (``sweeps/estimate.py``), from which
-``--dry-run`` estimates trials of its kind.
+``--dry-run`` estimates trials of its kind. The worker resolves the trial's algorithm again
+(``algorithm_on_worker``), so its reports say which code it ran there.
 """
 
 from __future__ import annotations
@@ -24,7 +25,9 @@ import ray
 import torch
 from ray import tune
 
+from preforl.algorithms import provenance
 from preforl.data import minari_store
+from preforl.errors import ConfigError
 from preforl.evaluate import LocalExecutor
 from preforl.logger import NullLogger
 from preforl.run import evaluator, load_dataset
@@ -34,7 +37,7 @@ from sweeps.estimate import record_trial
 from sweeps.executor import RayExecutor
 from sweeps.space import TrialSpec
 
-__all__ = ["HistoryLogger", "checkpoint_folder", "train_trial"]
+__all__ = ["HistoryLogger", "algorithm_on_worker", "checkpoint_folder", "train_trial"]
 
 
 class HistoryLogger(NullLogger):
@@ -67,13 +70,28 @@ def checkpoint_folder() -> Iterator[Path]:
         shutil.rmtree(folder, ignore_errors=True)
 
 
+def algorithm_on_worker(algo: str) -> dict[str, str]:
+    """The trial's algorithm resolved on this worker, as its provenance tags (``algo_path``,
+    ``algo_digest``: what this node ran). The driver resolved it before Ray started; a package
+    importable there but not on this node fails here, with the message saying so."""
+    try:
+        return provenance(algo)
+    except ConfigError as error:
+        node = ray.get_runtime_context().get_node_id()
+        raise ConfigError(f"{error} (on the Ray worker of node {node}: on a cluster, the "
+                          f"algorithm's package must be installed on every node, or its folder "
+                          f"be on every node's PYTHONPATH)") from None
+
+
 def train_trial(trial: dict[str, Any]) -> None:
     spec = TrialSpec(**trial["spec"])
+    algorithm = algorithm_on_worker(spec.algo)  # before the config, which resolves it too
     eval_workers = int(trial["eval_workers"])
     # Training and evaluation never overlap, so training may use every CPU of the trial.
     torch.set_num_threads(max(1, int(trial["cpus"]) + eval_workers))
     suite = get_suite(spec.suite)
     config = spec.config(suite)
+    suite = suite.with_options(config)  # minari: the D+ rule and evaluation env it sets
     dataset = load_dataset(suite, spec.task, algo=config.algo, obs=config.obs,  # on the training node
                            seed=config.data_seed)
     trainer = Trainer.create(config, dataset, logger=HistoryLogger())
@@ -87,7 +105,8 @@ def train_trial(trial: dict[str, Any]) -> None:
                     else LocalExecutor(trainer.device))
         evaluate = evaluator(suite, spec.task, trainer.config, executor, jobs=1 + eval_workers)
     context = ray.get_runtime_context()
-    info = {"dataset_id": dataset.dataset_id, "node_id": context.get_node_id(),
+    info = {**algorithm, "dataset_id": dataset.dataset_id, "success_rule": dataset.success_rule,
+            "node_id": context.get_node_id(),
             "device": str(trainer.device), "trained_precision": trainer.config.precision,
             "gpu_ids": ",".join(str(g) for g in context.get_accelerator_ids().get("GPU", []))}
     if not checkpoint:

@@ -100,20 +100,30 @@ def calibration_cache(tmp_path_factory):
 def local_ray(tmp_path_factory):
     """A local 2-core Ray for one test module, its workers reading a fresh datasets folder and
     importing the repository and ``tests/`` (test trainables live there)."""
+    with local_ray_session(tmp_path_factory.mktemp("datasets")):
+        yield
+
+
+@contextlib.contextmanager
+def local_ray_session(datasets, *paths):
+    """A local 2-core Ray whose workers read the datasets folder ``datasets`` and import the
+    repository, ``tests/`` and the folders ``paths`` (Ray's workers inherit the environment
+    of ``ray.init``, not the driver's sys.path)."""
     import ray
 
-    datasets = tmp_path_factory.mktemp("datasets")
     saved = {k: os.environ.get(k) for k in ("MINARI_DATASETS_PATH", "PYTHONPATH")}
     os.environ["MINARI_DATASETS_PATH"] = str(datasets)  # inherited by Ray's workers
-    os.environ["PYTHONPATH"] = f"{ROOT}{os.pathsep}{ROOT / 'tests'}"
+    os.environ["PYTHONPATH"] = os.pathsep.join(str(p) for p in (ROOT, ROOT / "tests", *paths))
     ray.init(num_cpus=2, include_dashboard=False)
-    yield
-    ray.shutdown()
-    for key, value in saved.items():
-        if value is None:
-            os.environ.pop(key, None)
-        else:
-            os.environ[key] = value
+    try:
+        yield
+    finally:
+        ray.shutdown()
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
 
 
 def sweep_runs(uri, experiment):

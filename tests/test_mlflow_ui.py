@@ -1,7 +1,9 @@
 """The MLflow UI as a new user meets it: the link a sweep ends with opens its experiment on the
-runs table, not on MLflow 3's GenAI page; the experiment is tagged as model training; the
-sweep's parent run says what the sweep is and where its report is."""
+runs table, not on MLflow 3's GenAI page, with the trials' task, algo, seed and score in view;
+the experiment is tagged as model training; the sweep's parent run says what the sweep is and
+where its report is; a trial's run starts and ends when the trial does."""
 
+import json
 import os
 import re
 import shutil
@@ -16,11 +18,13 @@ from sweeps.run import parser, plan_sweep
 from tests.servers import mlflow_server  # noqa: F401
 from tracking import schema
 from tracking.mlflow_logger import experiment_id, make_client
-from tracking.ui import experiment_link, ui_lines
+from tracking.ui import RUNS_VIEW, experiment_link, ui_lines
 
 SWEEP = ["--suite", "metaworld", "--tasks", "button-press", "--profile", "quick", "--seeds", "1",
          "--experiment", "ui-sweep"]
-RUNS_QUERY = "runs?workflowType=machine_learning&orderByKey=tags.%60mlflow.runName%60&orderByAsc=true"
+RUNS_QUERY = "runs?workflowType=machine_learning&viewStateShareKey=preforl-trials"
+# without the saved view (a store that refuses it): the same order, the UI's own columns
+ORDER_QUERY = "runs?workflowType=machine_learning&orderByKey=tags.%60mlflow.runName%60&orderByAsc=true"
 GENAI_PAGE = "Send your first trace"  # the GenAI page's greeting, on an experiment with no trace
 
 
@@ -59,6 +63,11 @@ def test_closing_lines_give_the_link_to_the_runs_table(tmp_path):
     assert ui_lines(uri, ["ui-sweep", "other"], heading="campaign c's experiments").splitlines()[
         2:4] == [f"  ui-sweep: {link}", "  other: (experiment not found there)"]
     assert experiment_link("http://mlflow:5000/", eid) == f"http://mlflow:5000/#/experiments/{eid}/{RUNS_QUERY}"
+    assert experiment_link(uri, eid, view=False) == f"http://127.0.0.1:5000/#/experiments/{eid}/{ORDER_QUERY}"
+    # the view the link opens, saved on the experiment as MLflow's UI saves one
+    saved = json.loads(make_client(uri).get_experiment(eid).tags["mlflow.sharedViewState.preforl-trials"])
+    assert saved["name"] == "trials: task, algo, seed, eval/score"
+    assert json.loads(saved["state"]) == RUNS_VIEW
 
     assert experiment.tags[schema.EXPERIMENT_KIND] == schema.TRAINING_KIND
     client = make_client(uri)  # an experiment made before the tag existed gets it when found
@@ -99,9 +108,37 @@ def test_a_campaigns_sweep_says_which_campaign_and_why(tmp_path):
     assert "Why this sweep" not in without
 
 
+def test_a_trials_run_starts_and_ends_when_the_trial_does(tmp_path, monkeypatch):
+    """Not at its first report (Tune's trial time includes the dataset's load and the steps
+    before it) nor when its checkpoint is uploaded: MLflow's Duration is the trial's. A driver
+    that resumes the trial later finds the run again, its start kept."""
+    from sweeps import mlflow_callback
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    args = parser().parse_args([*SWEEP, "--algos", "bc"])
+    plan = plan_sweep(args)
+    (spec,) = plan.trials
+    trial = SimpleNamespace(trial_id=spec.key, config={"spec": spec.as_dict()}, checkpoint=None)
+    times = iter([1_000_000, 1_500_000, 2_000_000, 3_000_000, 4_000_000])
+    monkeypatch.setattr(mlflow_callback, "_now_ms", lambda: next(times))
+    for resumed in (False, True):
+        callback = sweep_callback(args, plan, tmp_path / "ray", tmp_path / "reports", uri)
+        callback.setup()
+        callback.on_trial_start(0, [], trial)
+        if not resumed:
+            callback.on_trial_result(0, [], trial, {"history": [{"step": 10, "eval/score": 5.0}]})
+        callback.on_trial_complete(0, [], trial)
+        callback.on_experiment_end([])
+        client = make_client(uri)
+        (run,) = [r for r in client.search_runs([experiment_id(client, "ui-sweep")])
+                  if schema.TRIAL_KEY in r.data.tags]
+        assert (run.info.start_time, run.info.end_time) == (
+            1_000_000, 4_000_000 if resumed else 2_000_000)
+
+
 def chromium_dom(url, profile):
     """The page's DOM once Chromium has rendered the single-page app (a fresh profile, so no
-    remembered "Model training" toggle)."""
+    remembered "Model training" toggle), in a window wide enough for the view's columns."""
     chromium = shutil.which("chromium")
     if chromium is None:
         if os.environ.get("CI"):
@@ -111,6 +148,7 @@ def chromium_dom(url, profile):
         command = [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
                    "--disable-background-networking", "--disable-component-update",
                    "--disable-sync", f"--user-data-dir={profile}-{budget}",
+                   "--window-size=1400,900",
                    f"--virtual-time-budget={budget}", "--dump-dom", url]
         dom = subprocess.run(command, capture_output=True, text=True, timeout=180,
                              check=True).stdout
@@ -135,6 +173,15 @@ def test_the_link_opens_the_runs_table_in_headless_chromium(mlflow_server, tmp_p
     for run in runs:
         assert f'href="#/experiments/{eid}/runs/{run.info.run_id}"' in dom, run.info.run_name
         assert f">{run.info.run_name}<" in dom
+    # the saved view: the name column wide enough for a trial's name, then task, algo, seed
+    # and the final score, each trial's in its cell (the parent run has none)
+    for column in ("task", "algo", "seed", "eval/score"):
+        assert f'data-testid="sort-header-{column}"' in dom, column
+    assert re.search(r'col-id="attributes.`Run Name`"[^>]*width: 360px', dom)
+    cells = re.findall(r'id="cell-((?:tags|metrics)\.`[^`]+`)-\d+"[^>]*>([^<]*)</span>', dom)
+    assert {("tags.`task`", "button-press"), ("tags.`algo`", "bc"), ("tags.`algo`", "preforl"),
+            ("tags.`seed`", "0")} <= set(cells), cells
+    assert cells.count(("metrics.`eval/score`", "50")) == 2, cells  # each trial's
 
     # without the link's parameters the same experiment opens on the GenAI page (MLflow 3.18)
     dom = chromium_dom(f"{mlflow_server.uri}/#/experiments/{eid}", tmp_path / "profile-plain")

@@ -217,7 +217,7 @@ def test_html_is_one_file_with_inline_images(store, tmp_path):
     report = build_report(store.uri, [store.experiment], tmp_path / "out", log_to_mlflow=False)
     page = report.html.read_text()
     sources = re.findall(r'src="([^"]*)"', page)
-    assert len(sources) == len(report.figures) == 4
+    assert len(sources) == len(report.figures) + 1 == 5  # the figures and the forest plot
     assert all(src.startswith("data:image/png;base64,") for src in sources)
     assert not re.search(r"<link|<script|url\(|https?://", page)
     assert page.count("<table>") == 3  # Tables 1 and 6 and the comparisons
@@ -324,7 +324,9 @@ def test_html_renders_in_headless_chromium(store, tmp_path, browser_page):
     browser_page.goto(report.html.as_uri(), wait_until="load")
     images = browser_page.evaluate(
         "Array.from(document.images).map(i => [i.complete, i.naturalWidth, i.naturalHeight])")
-    assert len(images) == 5 and all(ok and w > 200 and h > 200 for ok, w, h in images)
+    # the forest plot first (as tall as the rows it has), then the figures
+    assert len(images) == 5 and all(ok and w > 200 and h > 100 for ok, w, h in images)
+    assert all(h > 200 for _, _, h in images[1:])
     # it opens on its verdicts: the counts and the forest plot on the first screen
     assert browser_page.locator("h2").first.inner_text() == "Verdicts"
     forest = browser_page.locator("#dashboard img").bounding_box()

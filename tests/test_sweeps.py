@@ -91,11 +91,13 @@ def observed_trials(task, algo, threads):
 
 
 def test_small_ablation_sweep_logs_every_trial(local_ray, tmp_path, capsys):
+    """A --verbose sweep (Tune's own table on the terminal, no driver.log; the default's
+    terminal: tests/test_sweep_terminal.py)."""
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     before = observed_trials("button-press", "preforl", 2)
     assert main([*LOCAL, "--algos", "preforl", "--grid", "sigma=0.01,0.05", "--seeds", "2",
                  "--storage", str(tmp_path / "ray"), "--tracking-uri", uri,
-                 "--experiment", "abl"]) == 0
+                 "--experiment", "abl", "--verbose"]) == 0
     # each trial added its own seconds for --dry-run: 20 steps, 2 evaluations of 2 episodes
     after = observed_trials("button-press", "preforl", 2)
     assert {name: after[name] - before[name] for name in after} == {
@@ -108,6 +110,7 @@ def test_small_ablation_sweep_logs_every_trial(local_ray, tmp_path, capsys):
     for column in ("task", "algo", "sigma", "seed", "step", "score", "pair weight"):
         assert column in header, header
     assert "spec" not in header and "TensorBoard" not in captured.out + captured.err
+    assert "Result for " in out and not (tmp_path / "ray" / "abl" / "driver.log").exists()
     assert not list((tmp_path / "ray" / "abl").glob("*/events.out.tfevents*"))
     client, _, kids = sweep_runs(uri, "abl")
     report = tmp_path / "reports" / "abl"  # built at the end of the sweep, logged to its parent
@@ -228,7 +231,7 @@ def test_a_restored_sweep_starts_its_pending_trials_in_the_plans_order(tmp_path)
     resumed = subprocess.run([*argv, "--resume"], cwd=ROOT, env=env, capture_output=True,
                              text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
-    _, _, kids = sweep_runs(uri, "order")  # a trial's run starts at its first report
+    _, _, kids = sweep_runs(uri, "order")  # a trial's run starts when the trial does
     assert [r.info.run_name for r in sorted(kids, key=lambda r: r.info.start_time)] == [
         f"metaworld-button-press-{algo}-seed{seed}" for seed in (0, 1) for algo in ("preforl", "bc")]
     assert all(r.info.status == "FINISHED" for r in kids)
@@ -290,6 +293,11 @@ def test_failing_trial_is_reported_and_the_others_finish(local_ray, tmp_path, ca
     captured = capsys.readouterr()
     assert "FAILED metaworld-button-press-bc-seed1" in captured.err
     assert "seed 1 is broken on purpose" in captured.err
+    # the live view says it too, as it happens (Tune's traceback is in driver.log)
+    (line,) = [line for line in captured.out.splitlines() if " FAILED: " in line]
+    assert " bc " in line and line.endswith("ValueError: seed 1 is broken on purpose")
+    assert "Traceback" not in captured.out + captured.err
+    assert "seed 1 is broken on purpose" in (tmp_path / "ray" / "fail" / "driver.log").read_text()
     assert "| button-press | bc | - |" in captured.out and "1/2 |" in captured.out
     _, _, kids = sweep_runs(uri, "fail")
     status = {r.info.run_name: r.info.status for r in kids}

@@ -28,7 +28,7 @@ def training_curves(results: list[RunResult], suite: str, path: Path) -> Path | 
     runs = [r for r in results if r.suite == suite and r.ablation == "none"]
     if not runs:
         return None
-    tasks = [t for t in get_spec(suite).tasks if any(r.task == t for r in runs)]
+    tasks = get_spec(suite).in_task_order(r.task for r in runs)  # minari's: dataset ids
     fig, axes = panel_grid(len(tasks))
     for ax, task in zip(axes, tasks, strict=False):
         groups: dict[tuple[str, str], list[RunResult]] = defaultdict(list)
@@ -63,7 +63,7 @@ def sigma_effect(results: list[RunResult], path: Path) -> Path | None:
     fig, axes = panel_grid(len(suites), columns=2)
     for ax, suite in zip(axes, suites, strict=False):
         sigmas = sorted({float(r.params["sigma"]) for r in runs if r.suite == suite})
-        for task in [t for t in get_spec(suite).tasks if any(r.task == t for r in runs)]:
+        for task in get_spec(suite).in_task_order(r.task for r in runs if r.suite == suite):
             points = defaultdict(list)
             for run in runs:
                 if run.suite == suite and run.task == task:

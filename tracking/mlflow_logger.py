@@ -116,8 +116,9 @@ class MlflowLogger:
         """The resolved config as ``config.json``, next to the flat params."""
         self.client.log_dict(self.run_id, config, "config.json")
 
-    def finish(self, status: str = "FINISHED") -> None:
-        self.client.set_terminated(self.run_id, status)
+    def finish(self, status: str = "FINISHED", end_time: int | None = None) -> None:
+        """Ends the run at ``end_time`` (ms since the epoch; default now)."""
+        self.client.set_terminated(self.run_id, status, end_time)
 
     def close(self) -> None:
         pass
@@ -201,9 +202,11 @@ def find_or_create_run(
     tags: dict[str, Any],
     parent_run_id: str | None = None,
     reopen: bool = True,
+    start_time: int | None = None,
 ) -> MlflowLogger:
-    """The run tagged ``key_tag = key`` (under ``parent_run_id``), created if there is none;
-    a run found again is set back to RUNNING (``reopen``) or left as it is."""
+    """The run tagged ``key_tag = key`` (under ``parent_run_id``), created if there is none
+    (started at ``start_time``, ms since the epoch; default now); a run found again keeps its
+    start and is set back to RUNNING (``reopen``) or left as it is."""
     filters = [f"tags.{key_tag} = '{key}'"]
     if parent_run_id:
         filters.append(f"tags.`{MLFLOW_PARENT_RUN_ID}` = '{parent_run_id}'")
@@ -215,8 +218,8 @@ def find_or_create_run(
     all_tags = {key_tag: key, MLFLOW_RUN_NAME: run_name, **tags}
     if parent_run_id:
         all_tags[MLFLOW_PARENT_RUN_ID] = parent_run_id
-    run = client.create_run(experiment, tags={k: str(v) for k, v in all_tags.items()},
-                            run_name=run_name)
+    run = client.create_run(experiment, start_time=start_time,
+                            tags={k: str(v) for k, v in all_tags.items()}, run_name=run_name)
     return MlflowLogger(client, run.info.run_id)
 
 

@@ -132,6 +132,10 @@ def _summary(report: Report, tracking_uri: str) -> list[str]:
              + ". Scores are each run's last `eval/score`"
              + "".join(f"; {suite}: {get_spec(suite).headline}"
                        for suite in sorted({r.suite for r in runs.results})) + "."]
+    rules = sorted({(r.suite, r.task, r.success_rule) for r in runs.results if r.success_rule})
+    if rules:  # datasets split by a rule of their own (suite minari; the paper has no numbers)
+        lines.append("D+ (the successful trajectories) by dataset: " + "; ".join(
+            f"{suite} `{task}`: {rule}" for suite, task, rule in rules) + ".")
     if missing:
         lines.append(f"Tables with no runs yet: {', '.join(missing)}.")
     lines.append("The paper gives no numbers for Table 7 (its text has only the caption) nor for "

@@ -41,6 +41,7 @@ class RunResult:
     curve: tuple[tuple[int, float], ...]  # (step, eval/score), steps increasing
     profile: str = ""  # the trial's profile tag (paper | quick); "" when the run has none
     sweep: str = ""  # the sweep's parent run id: runs paired by seed must share it
+    success_rule: str = ""  # which rule made its dataset's D+ ("": the suite's documented one)
 
     def setting(self, without: str | None = None) -> str:
         """The swept values as ``name=value, ...`` (minus ``without``): runs of one algorithm
@@ -98,7 +99,8 @@ def load_runs(client: MlflowClient, experiments: list[str]) -> LoadedRuns:
                 algo=tags["algo"], ablation=tags["ablation"], seed=int(tags.get(schema.SEED, -1)),
                 params=dict(run.data.params), swept=_swept(tags, run.data.params),
                 score=curve[-1][1], curve=curve, profile=tags.get(schema.PROFILE, ""),
-                sweep=tags[MLFLOW_PARENT_RUN_ID]))
+                sweep=tags[MLFLOW_PARENT_RUN_ID],
+                success_rule=tags.get(schema.SUCCESS_RULE, "")))
     loaded.results = _with_fixed_settings(loaded.results)
     return loaded
 
@@ -165,11 +167,12 @@ def _off_profile(run: RunResult, name: str) -> bool:
 
 @cache
 def _profile_params(suite: str, profile: str, obs: str, algo: str) -> dict[str, str] | None:
-    """The params a run of ``profile`` logs without --set (None: no such suite or profile)."""
+    """The params a run of ``profile`` logs without --set (None: no such suite or profile, or
+    an algorithm from outside the package that this process cannot import)."""
     try:
-        values = get_spec(suite).profile_values(profile, obs)
+        config = TrainConfig.from_values({**get_spec(suite).profile_values(profile, obs),
+                                          "algo": algo})
     except PreforlError:
         return None
-    config = TrainConfig.from_values({**values, "algo": algo})
     return {name: param_text(value) for name, value in config.to_params().items()}
 

@@ -2,9 +2,11 @@
 with (``sweeps/mlflow_callback.py``) and the report reads with (``tracking/results.py``).
 
 One parent run per sweep, found again by ``SWEEP``; one child run per trial under it
-(``mlflow.parentRunId``), found again by ``TRIAL_KEY`` and tagged with ``trial_tags``. Params
-are the hyperparameter names of ``preforl.config.TrainConfig`` plus ``DATASET_ID``; metrics
-``train/*`` and ``eval/*`` with their gradient step, ``SCORE`` the suite's headline number.
+(``mlflow.parentRunId``), found again by ``TRIAL_KEY`` and tagged with ``trial_tags`` and the
+``RUN_INFO`` its reports carry. Params are the hyperparameter names of
+``preforl.config.TrainConfig`` and of the algorithm's own (``Algorithm.Hyperparameters``) plus
+``DATASET_ID``; metrics ``train/*`` and ``eval/*`` with their gradient step, ``SCORE`` the
+suite's headline number.
 """
 
 from __future__ import annotations
@@ -14,7 +16,8 @@ from typing import Any
 
 __all__ = ["ARTIFACT_CHECKPOINT", "ARTIFACT_CONFIG", "ARTIFACT_REPORT", "ASKED_BY", "CONFIG",
            "DATASET_ID", "ERROR", "GIT_COMMIT", "PROFILE", "ROUND", "RUN_INFO", "SCORE", "SEED", "STOPPED_AT",
-           "STOPPED_BY", "SWEEP", "SWEPT", "TRIAL_KEY", "TRIAL_TAGS", "swept_names", "trial_tags"]
+           "STOPPED_BY", "SUCCESS_RULE", "SWEEP", "SWEPT", "TRIAL_KEY", "TRIAL_TAGS", "swept_names",
+           "trial_tags"]
 
 SWEEP = "sweep"  # parent run: the sweep's name
 TRIAL_KEY = "trial_key"  # child run: the trial's name (suite, task, algo, swept values, seed)
@@ -29,8 +32,12 @@ ERROR = "error"  # a failed trial's last error
 CONFIG = "config"  # the configuration's name, shared by its (task, seed) runs
 STOPPED_BY = "stopped_by"  # the scheduler that stopped the configuration early (asha)
 STOPPED_AT = "stopped_at_step"  # the gradient step it was stopped at
-# where a trial ran (its reports), and the precision it trained in (precision=auto resolved)
-RUN_INFO = ("dataset_id", "node_id", "device", "gpu_ids", "trained_precision")
+# where a trial ran (its reports), the precision it trained in (precision=auto resolved), and
+# the algorithm it ran there: its import path and source digest (preforl.algorithms.provenance);
+# and which rule made its dataset's D+ ("" where the suite's documented one does)
+SUCCESS_RULE = "success_rule"
+RUN_INFO = ("dataset_id", "node_id", "device", "gpu_ids", "trained_precision", "algo_path",
+            "algo_digest", SUCCESS_RULE)
 DATASET_ID = "dataset_id"  # param: the Minari dataset a trial trained on
 SCORE = "eval/score"
 # a trial of a round added by --until-decided (sweeps/rounds.py): its round, and the claims

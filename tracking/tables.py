@@ -145,9 +145,7 @@ def build_table(spec: TableSpec, results: list[RunResult]) -> Table | None:
             for p in paper:
                 if _paper_key(spec, p) == column.key:
                     cells[(p.task, column)] = Cell(p.mean, p.std, 0)
-    order = get_spec(spec.suite).tasks
-    present = {task for task, _ in cells}
-    tasks = tuple(t for t in order if t in present) + tuple(sorted(present - set(order)))
+    tasks = tuple(get_spec(spec.suite).in_task_order(task for task, _ in cells))
     return Table(spec, tasks, tuple(columns), _embolden(cells, tasks, columns), len(runs))
 
 

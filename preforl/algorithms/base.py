@@ -4,14 +4,15 @@ minimises over one batch (paper section 3).
 The trainer runs the policy once over a ``PairBatch`` and hands the algorithm the step's
 ``StepTerms``: the positive segments' log-likelihoods and, for every pair, the preference
 logit S⁺ - λ S⁻ of eq. 3. An algorithm picks its negatives (``negatives``), turns the terms
-into its loss (``loss``) and may report extra metrics (``metrics``).
+into its loss (``loss``) and may report extra metrics (``metrics``). One may declare
+hyperparameters of its own (``Algorithm.Hyperparameters``) beside ``TrainConfig``'s.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch
 
@@ -64,12 +65,37 @@ def contrastive_loss(terms: StepTerms, config: TrainConfig) -> torch.Tensor:
 
 
 class Algorithm(ABC):
-    """A training objective, chosen by ``TrainConfig.algo`` from ``preforl.algorithms``."""
+    """A training objective, chosen by ``TrainConfig.algo`` from ``preforl.algorithms``: a
+    built-in's name, an installed package's entry point or an import path ``module:Class``.
+    It is built with no arguments, once per process.
 
-    name: ClassVar[str]
+    Its own hyperparameters, if it has any, are a frozen dataclass set as the class attribute
+    ``Hyperparameters``, one field per hyperparameter, each with a default (bool, int, float
+    or str: the type ``--set`` values are parsed to) and a help text::
+
+        class WeightedBc(Algorithm):
+            @dataclass(frozen=True)
+            class Hyperparameters:
+                weight: float = field(default=1.0, metadata={"help": "scale of the BC loss"})
+
+                def __post_init__(self) -> None:  # checks: a ConfigError says what is wrong
+                    if self.weight <= 0:
+                        raise ConfigError(f"weight must be > 0, got {self.weight}")
+
+            def loss(self, terms, config):
+                return config.algo_params.weight * terms.bc_loss
+
+    Their names are ``--set``/``--grid`` names and MLflow params like ``TrainConfig``'s (so none
+    may be one of those), ``train --algo NAME --help`` lists them, and the methods read the
+    run's values as ``config.algo_params``, an instance of ``Hyperparameters``.
+    """
+
+    name: ClassVar[str]  # a built-in's key in ALGORITHMS (one from outside goes by its reference)
     # Whether it contrasts D+ with failed trajectories, so needs a dataset that has some
     # (a suite may keep a separate one for it: ``Suite.failures_dataset``).
     needs_failures: ClassVar[bool] = False
+    # Its own hyperparameters (see above); None: only TrainConfig's.
+    Hyperparameters: ClassVar[type[Any] | None] = None
 
     @abstractmethod
     def negatives(self, dataset: TrajectoryDataset, config: TrainConfig, segments: Segments, *,

@@ -37,7 +37,8 @@ from preforl.data.seeds import eval_seeds as eval_seeds  # re-exported: the shar
 from preforl.errors import DatasetError
 
 __all__ = ["FlatGoalObservation", "dataset_metadata", "env_constructor", "eval_seeds",
-           "eval_spec_json", "make_env", "normalized_score", "reference_scores"]
+           "eval_spec_json", "make_env", "metadata_version", "normalized_score",
+           "reference_scores", "stored_spec_json"]
 
 
 def _metadata_file(dataset_id: str) -> Path:
@@ -50,14 +51,20 @@ def _read_metadata(path: str, mtime_ns: int) -> dict[str, Any]:
         return cast(dict[str, Any], json.load(handle))
 
 
-def dataset_metadata(dataset_id: str, missing_hint: str | None = None) -> dict[str, Any]:
-    """The Minari metadata of local dataset ``dataset_id`` (cached, see the module docstring)."""
+def metadata_version(dataset_id: str, missing_hint: str | None = None) -> tuple[str, int]:
+    """(path, modification time) of local dataset ``dataset_id``'s ``metadata.json``: the key of
+    what is cached from a dataset, so a different ``MINARI_DATASETS_PATH`` or a replaced dataset
+    is read again. A missing dataset raises the error naming how to make it."""
     path = _metadata_file(dataset_id)
     try:
-        mtime = path.stat().st_mtime_ns
+        return str(path), path.stat().st_mtime_ns
     except FileNotFoundError:
         raise missing_dataset_error(dataset_id, missing_hint) from None
-    return _read_metadata(str(path), mtime)
+
+
+def dataset_metadata(dataset_id: str, missing_hint: str | None = None) -> dict[str, Any]:
+    """The Minari metadata of local dataset ``dataset_id`` (cached, see the module docstring)."""
+    return _read_metadata(*metadata_version(dataset_id, missing_hint))
 
 
 def _spec_json(text: str) -> str:
@@ -69,13 +76,20 @@ def _spec_json(text: str) -> str:
     return text
 
 
-def eval_spec_json(dataset_id: str, fallback_env_id: str) -> str:
-    """The env spec evaluation uses for ``dataset_id`` (see the module docstring), as JSON."""
+def stored_spec_json(dataset_id: str) -> str | None:
+    """The env spec ``dataset_id`` records for evaluation, as JSON: its ``eval_env_spec``, else
+    its ``env_spec`` (what Minari's ``recover_environment(eval_env=True)`` makes); None if it
+    records neither."""
     metadata = dataset_metadata(dataset_id)
     for key in ("eval_env_spec", "env_spec"):
         if isinstance(metadata.get(key), str) and metadata[key]:
             return _spec_json(metadata[key])
-    return gym.spec(fallback_env_id).to_json()
+    return None
+
+
+def eval_spec_json(dataset_id: str, fallback_env_id: str) -> str:
+    """The env spec evaluation uses for ``dataset_id`` (see the module docstring), as JSON."""
+    return stored_spec_json(dataset_id) or gym.spec(fallback_env_id).to_json()
 
 
 class FlatGoalObservation(gym.ObservationWrapper):

@@ -273,10 +273,10 @@ def flatten_observations(obs: np.ndarray | Mapping[str, Any]) -> np.ndarray:
     return np.concatenate([flatten_observations(obs[k]) for k in keys], axis=-1)
 
 
-def success_from_infos(episode: Any) -> bool:
-    """Success = ``infos["success"]`` true at any step (KeyError when the infos lack it)."""
+def success_from_infos(episode: Any, key: str = "success") -> bool:
+    """Success = ``infos[key]`` true at any step (KeyError when the infos lack it)."""
     infos = episode.infos or {}  # None when the dataset stored no infos
-    return bool(np.any(np.asarray(infos["success"])))
+    return bool(np.any(np.asarray(infos[key])))
 
 
 def success_from_return(eta: float) -> SuccessRule:

@@ -33,7 +33,6 @@ from preforl.data import d4rl
 from preforl.data.minari_store import (
     combine_datasets,
     dataset_exists,
-    dataset_path,
     load_trajectories,
 )
 from preforl.data.trajectories import DatasetError, TrajectoryDataset
@@ -96,11 +95,6 @@ def ensure_dataset(task: str) -> str:
     return did
 
 
-def _cache_key(did: str) -> tuple[str, int]:
-    path = dataset_path(did) / "data" / "metadata.json"
-    return str(path), path.stat().st_mtime_ns
-
-
 def episode_returns(data: TrajectoryDataset) -> np.ndarray:
     """Undiscounted return of every trajectory (float64 sums of the stored rewards)."""
     return np.add.reduceat(data.rewards.double().numpy(), data.starts.numpy())
@@ -122,7 +116,7 @@ def load(task: str) -> TrajectoryDataset:
     last = (dense.starts + dense.lengths - 1)[torch.from_numpy(success)]
     rewards = torch.zeros_like(dense.rewards)
     rewards[last] = 1.0
-    _THRESHOLDS[_cache_key(did)] = threshold
+    _THRESHOLDS[d4rl.metadata_version(did)] = threshold
     return dataclasses.replace(dense, rewards=rewards, success=torch.from_numpy(success))
 
 
@@ -130,9 +124,9 @@ def return_threshold(task: str) -> float:
     """The task's 75th-percentile return threshold (loads the dataset if not yet known)."""
     did = ensure_dataset(task)
     d4rl.dataset_metadata(did, download_hint(task))
-    if _cache_key(did) not in _THRESHOLDS:
+    if d4rl.metadata_version(did) not in _THRESHOLDS:
         load(task)
-    return _THRESHOLDS[_cache_key(did)]
+    return _THRESHOLDS[d4rl.metadata_version(did)]
 
 
 def env_factory(task: str) -> Callable[[], gym.Env]:

@@ -43,6 +43,9 @@ class TrajectoryDataset:
     action_high: torch.Tensor  # (act_dim,)
     dataset_id: str
     images: torch.Tensor | None = None  # (N, H, W, 3) uint8, image datasets only
+    # which rule made D+, as runs record it and the report names it ("": the suite's one,
+    # documented with it); datasets of any rule set it (preforl.data.minari_any)
+    success_rule: str = ""
 
     @classmethod
     def from_episodes(
