@@ -52,6 +52,8 @@ def driver_log(path: Path, header: str) -> Iterator[None]:
                                               if isinstance(lg, logging.Logger)}}
         moved = [(handler, handler.setStream(log)) for name, logger in loggers.items()
                  for handler in logger.handlers if isinstance(handler, logging.StreamHandler)
+                 # a closed stream (an earlier capture's) takes no lines and cannot be flushed
+                 and not getattr(handler.stream, "closed", False)
                  and (handler.stream in (out, err) or name.partition(".")[0] == "ray")]
         warnings = logging.StreamHandler(err)
         warnings.setLevel(logging.WARNING)

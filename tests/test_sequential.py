@@ -130,6 +130,7 @@ def test_until_decided_adds_one_round_and_stops_there(local_ray, tmp_path, capsy
             "--seeds", "2", "--until-decided", "--max-seeds", "5", "--num-cpus", "2",
             "--storage", str(storage), "--tracking-uri", uri, "--experiment", "rounds",
             "--report-dir", str(tmp_path / "report"), "--max-failures", "0"]
+    CRASH_MARKER.unlink(missing_ok=True)  # none left by an interrupted earlier run
     if crash:
         CRASH_MARKER.write_text("")
         assert main(argv, trainable=constructed_score_trainable) == 1
