@@ -1,4 +1,5 @@
-"""``--until-decided``: which trials the next round adds, and the sweep's sequential verdicts.
+"""``--until-decided``: the rounds after a sweep's trials, which trials each adds, and the
+sweep's sequential verdicts.
 
 After the sweep's own seeds (look 1), each round adds the seeds of the next look
 (``tracking.inference.sequential.schedule``) to the trials of the settings an open row
@@ -12,20 +13,70 @@ reads every round.
 
 from __future__ import annotations
 
+import argparse
 import csv
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from preforl.errors import ConfigError
 from preforl.suites import Suite
-from sweeps.space import TrialSpec
+from sweeps.space import DEFAULT_SEEDS, TrialSpec
 from tracking import schema
+from tracking.archive import finished_trials
 from tracking.inference.claims import same_value
-from tracking.inference.sequential import SequentialRow
-from tracking.mlflow_logger import param_text
+from tracking.inference.sequential import SequentialRow, schedule, sequential_verdicts
+from tracking.mlflow_logger import make_client, param_text
+from tracking.results import load_runs
 
-__all__ = ["added_trials", "sequential_table", "write_sequential_csv"]
+if TYPE_CHECKING:
+    from sweeps.run import SweepPlan
+
+__all__ = ["added_trials", "looks_of", "run_rounds", "sequential_table", "write_sequential_csv"]
+
+TuneRound = Callable[[argparse.Namespace, "SweepPlan"], int]  # run.py's _tune for a round
+
+
+def looks_of(args: argparse.Namespace) -> list[int]:
+    """The sweep's looks (``tracking.inference.sequential.schedule``) from its options."""
+    first = DEFAULT_SEEDS[args.profile] if args.seeds is None else args.seeds
+    try:
+        return schedule(first, args.max_seeds)
+    except ValueError as error:
+        raise ConfigError(f"--until-decided: {error}") from None
+
+
+def run_rounds(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: Path,
+               tracking_uri: str, tune_round: TuneRound) -> int:
+    """After the sweep's own trials: a round of seeds at a time for the settings whose
+    verdict is still open, until none is or the last look; a resumed sweep goes on with the
+    round it stopped in. Ends with the sequential verdicts, printed and in ``sequential.csv``."""
+    looks = looks_of(args)
+    client = make_client(tracking_uri)
+    for number in range(1, len(looks)):
+        rows = sequential_verdicts(load_runs(client, [plan.experiment]).results, looks)
+        asking = [r for r in rows if r.open and r.look.number == number]
+        trials = added_trials(plan.suite, plan.most, asking, range(looks[number - 1],
+                                                                   looks[number]), number)
+        if not trials:
+            break
+        added = replace(plan, trials=trials, round=number)
+        resume = (storage / added.state_name).exists()
+        if not resume:  # a round restored from an archive keeps its finished trials
+            done = finished_trials(client, plan.experiment)
+            added = replace(added, trials=[t for t in trials if t.key not in done])
+        print(f"round {number} of --until-decided: {len(trials)} trials (seeds "
+              f"{looks[number - 1]}-{looks[number] - 1}) for {len(asking)} open row"
+              f"{'s' if len(asking) != 1 else ''}{', resumed' if resume else ''}", flush=True)
+        code = tune_round(argparse.Namespace(**{**vars(args), "resume": resume}), added)
+        if code != 0:
+            return code
+    rows = sequential_verdicts(load_runs(client, [plan.experiment]).results, looks)
+    print(sequential_table(rows))
+    write_sequential_csv(rows, report_dir / "sequential.csv")
+    return 0
 
 
 def added_trials(suite: Suite, candidates: Sequence[TrialSpec], rows: Sequence[SequentialRow],

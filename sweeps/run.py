@@ -121,7 +121,10 @@ def plan_sweep(args: argparse.Namespace) -> SweepPlan:
         return SweepPlan(suite, tasks, planned_runs(search), args.experiment or
                          f"{suite.name}-{args.search}-{args.profile}", search)
     check_grid_arguments(args)
-    _check_rounds(args)
+    if args.until_decided:
+        from sweeps.rounds import looks_of
+
+        looks_of(args)  # a bad --max-seeds fails here, before Ray
     trials = expand_trials(
         suite, tasks=tasks, algos=algos, seeds=DEFAULT_SEEDS[args.profile] if args.seeds is None
         else args.seeds, profile=args.profile, ablation=args.ablation,
@@ -137,64 +140,17 @@ def plan_sweep(args: argparse.Namespace) -> SweepPlan:
     return SweepPlan(suite, tasks, trials, experiment, most=most)
 
 
-def _check_rounds(args: argparse.Namespace) -> None:
-    if not args.until_decided:
-        return
-    from tracking.inference.sequential import schedule
-
-    first = DEFAULT_SEEDS[args.profile] if args.seeds is None else args.seeds
-    try:
-        schedule(first, args.max_seeds)
-    except ValueError as error:
-        raise ConfigError(f"--until-decided: {error}") from None
-
-
-def _looks(args: argparse.Namespace) -> list[int]:
-    from tracking.inference.sequential import schedule
-
-    return schedule(DEFAULT_SEEDS[args.profile] if args.seeds is None else args.seeds,
-                    args.max_seeds)
-
-
 def _tune_rounds(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: Path,
                  tracking_uri: str, trainable: Any,
                  campaign: CampaignContext | None = None) -> int:
-    """The sweep's trials, then (``--until-decided``) a round of seeds at a time for the
-    settings whose verdict is still open (``sweeps/rounds.py``), until none is or the last
-    look; a resumed sweep goes on with the round it stopped in."""
+    """The sweep's trials, then with ``--until-decided`` its rounds (``sweeps/rounds.py``)."""
     code = _tune(args, plan, storage, report_dir, tracking_uri, trainable, campaign)
     if not args.until_decided or code != 0:
         return code
-    from sweeps.rounds import added_trials, sequential_table, write_sequential_csv
-    from tracking.archive import finished_trials
-    from tracking.inference.sequential import sequential_verdicts
-    from tracking.results import load_runs
+    from sweeps.rounds import run_rounds
 
-    looks = _looks(args)
-    client = make_client(tracking_uri)
-    for number in range(1, len(looks)):
-        rows = sequential_verdicts(load_runs(client, [plan.experiment]).results, looks)
-        asking = [r for r in rows if r.open and r.look.number == number]
-        trials = added_trials(plan.suite, plan.most, asking, range(looks[number - 1],
-                                                                   looks[number]), number)
-        if not trials:
-            break
-        added = replace(plan, trials=trials, round=number)
-        resume = (storage / added.state_name).exists()
-        if not resume:  # a round restored from an archive keeps its finished trials
-            done = finished_trials(client, plan.experiment)
-            added = replace(added, trials=[t for t in trials if t.key not in done])
-        print(f"round {number} of --until-decided: {len(trials)} trials (seeds "
-              f"{looks[number - 1]}-{looks[number] - 1}) for {len(asking)} open row"
-              f"{'s' if len(asking) != 1 else ''}{', resumed' if resume else ''}", flush=True)
-        code = _tune(argparse.Namespace(**{**vars(args), "resume": resume}), added, storage,
-                     report_dir, tracking_uri, trainable, campaign)
-        if code != 0:
-            return code
-    rows = sequential_verdicts(load_runs(client, [plan.experiment]).results, looks)
-    print(sequential_table(rows))
-    write_sequential_csv(rows, report_dir / "sequential.csv")
-    return 0
+    return run_rounds(args, plan, storage, report_dir, tracking_uri, lambda round_args, added: _tune(
+        round_args, added, storage, report_dir, tracking_uri, trainable, campaign))
 
 
 def run_sweep(args: argparse.Namespace, trainable: Any = None) -> int:

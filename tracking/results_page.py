@@ -153,7 +153,7 @@ def write_results_page(report: Report, client) -> Path:
     pooled = [row for row in report.claims if row.statistic == MEAN_OVER_TASKS]
     if pooled:  # the claim figure of the row that pools the most tasks
         headline = max(pooled, key=lambda row: len(row.tasks))
-        setting = re.sub(r"seeds [0-9/-]+( per task)?, ", "", headline.setting)
+        setting = headline.setting_without_seeds
         figures += [f for f in report.figures if f[1].name.startswith(f"claim_{headline.claim.id}")
                     and f[0].endswith(f"({setting})")][:1]
     if figures:

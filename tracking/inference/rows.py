@@ -13,6 +13,7 @@ each its family-wise decision (``tracking.inference.multiplicity``).
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 
@@ -39,6 +40,7 @@ from tracking.tables import PAPER_NAMES
 __all__ = ["ClaimRow", "Claims", "MEAN_OVER_TASKS", "PER_TASK", "build_claims"]
 
 PER_TASK, MEAN_OVER_TASKS = "difference of means", "mean difference over tasks"
+_SEEDS = re.compile(r"seeds [0-9/-]+( per task)?, ")  # what _seeds_text and the rows write
 
 
 @dataclass(frozen=True)
@@ -64,6 +66,12 @@ class ClaimRow:
     @property
     def outcome(self) -> str:
         return self.verdict.outcome if self.verdict else "no runs"
+
+    @property
+    def setting_without_seeds(self) -> str:
+        """The setting as its contrast names it (``Setting.text("")``): the same for a row
+        at every count of seeds, and in the caption of the row's claim figure."""
+        return _SEEDS.sub("", self.setting)
 
 
 @dataclass

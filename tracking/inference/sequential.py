@@ -21,7 +21,6 @@ for the settings it compares.
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
@@ -76,12 +75,9 @@ class SequentialRow:
         return self.row.outcome in DECIDED
 
 
-_SEEDS = re.compile(r"seeds [0-9/-]+( per task)?, ")
-
-
 def row_key(row: ClaimRow) -> tuple[str, str, str, str]:
     """A row's identity across looks: claim, comparison, scope, setting (seeds aside)."""
-    return row.claim.id, row.comparison, row.scope, _SEEDS.sub("", row.setting)
+    return row.claim.id, row.comparison, row.scope, row.setting_without_seeds
 
 
 def sequential_verdicts(results: Iterable[RunResult], looks: Sequence[int],
