@@ -13,6 +13,7 @@ error's last line, and the sweep ends with a FAILED line per trial (``sweeps/out
 from __future__ import annotations
 
 import contextlib
+import io
 import logging
 import sys
 import time
@@ -50,11 +51,12 @@ def driver_log(path: Path, header: str) -> Iterator[None]:
         known = dict(logging.Logger.manager.loggerDict)  # a copy: threads add to it
         loggers = {"": logging.getLogger(), **{name: lg for name, lg in known.items()
                                               if isinstance(lg, logging.Logger)}}
-        moved = [(handler, handler.setStream(log)) for name, logger in loggers.items()
-                 for handler in logger.handlers if isinstance(handler, logging.StreamHandler)
-                 # a closed stream (an earlier capture's) takes no lines and cannot be flushed
-                 and not getattr(handler.stream, "closed", False)
-                 and (handler.stream in (out, err) or name.partition(".")[0] == "ray")]
+        # a handler can sit on several loggers (pytest's on every non-propagating one): each
+        # is moved once, or the second move would take the log for the stream to give back
+        handlers = {id(handler): handler for logger in loggers.values()
+                    for handler in logger.handlers if isinstance(handler, logging.StreamHandler)
+                    and _writes_to_terminal(handler, (out, err))}
+        moved = [(handler, handler.setStream(log)) for handler in handlers.values()]
         warnings = logging.StreamHandler(err)
         warnings.setLevel(logging.WARNING)
         ours = [logging.getLogger(name) for name in _PROJECT_LOGGERS]
@@ -69,8 +71,20 @@ def driver_log(path: Path, header: str) -> Iterator[None]:
             _TERMINAL.pop()
             for logger in ours:
                 logger.removeHandler(warnings)
-            for handler, stream in moved:
+            for handler, stream in reversed(moved):
                 handler.setStream(stream)
+
+
+def _writes_to_terminal(handler: logging.StreamHandler, terminal: tuple[TextIO, TextIO]) -> bool:
+    """Whether ``driver_log`` sends ``handler``'s lines to the log: it writes to this process's
+    stdout or stderr, or it is Ray's own (made at import with the stderr of then). Other
+    handlers on Ray's loggers keep their streams (pytest puts its own on every logger that does
+    not propagate), so do lines kept in memory (a ``StringIO``: a test's or a notebook's
+    capture), and a closed stream (an earlier capture's) takes no lines and cannot be flushed."""
+    stream = handler.stream
+    if isinstance(stream, io.StringIO) or getattr(stream, "closed", False):
+        return False
+    return stream in terminal or type(handler).__module__.partition(".")[0] == "ray"
 
 
 class LiveView(tune.Callback):

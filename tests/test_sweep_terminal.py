@@ -3,6 +3,7 @@ a live line per trial when it changes (Tune's tables and per-result dumps in dri
 closing lines that say what the table means. The live view and the notes without Ray; one
 small sweep as a new user runs it, in a subprocess with its own local Ray."""
 
+import io
 import pickle
 import subprocess
 import sys
@@ -98,20 +99,48 @@ def test_the_log_takes_rays_log_lines_and_the_terminal_keeps_the_projects_warnin
 
     import ray  # noqa: F401  (its handler of the ray loggers, made at import)
 
-    (handler,) = logging.getLogger("ray").handlers
+    # Ray's handler; pytest's own capture sits on the ray loggers too (they do not propagate)
+    (handler,) = [h for h in logging.getLogger("ray").handlers
+                  if type(h).__module__.partition(".")[0] == "ray"]
     stream = handler.stream
+    captures = [h for h in logging.getLogger("ray").handlers
+                if isinstance(getattr(h, "stream", None), io.StringIO)]
     with driver_log(tmp_path / "driver.log", ""):
         print("Result for ...")
         logging.getLogger("ray.tune.tune").warning("Trials did not complete: [x]")
         logging.getLogger("tracking.outbox").warning("MLflow tracking server http://x does not "
                                                      "answer; queueing writes")
     assert handler.stream is stream  # given back
+    # a capture in memory keeps its stream and, where it sits on several loggers, gets it back
+    assert captures and all(isinstance(h.stream, io.StringIO) for h in captures)
     captured = capsys.readouterr()
     assert captured.err == "MLflow tracking server http://x does not answer; queueing writes\n"
     assert captured.out == ""
     log = (tmp_path / "driver.log").read_text()
     assert log.startswith("Result for ...\n") and "Trials did not complete: [x]" in log
     assert "does not answer" not in log
+
+
+def test_a_handler_on_two_loggers_writes_to_the_log_once_and_gets_its_stream_back(
+        tmp_path, capsys):
+    import logging
+
+    shared = logging.StreamHandler(sys.stderr)
+    loggers = [logging.getLogger(f"preforl_test_two.{name}") for name in ("a", "b")]
+    for logger in loggers:
+        logger.propagate = False
+        logger.addHandler(shared)
+    try:
+        with driver_log(tmp_path / "driver.log", ""):
+            loggers[0].warning("from a")
+            loggers[1].warning("from b")
+        assert shared.stream is sys.stderr
+        loggers[0].warning("after")
+    finally:
+        for logger in loggers:
+            logger.removeHandler(shared)
+    assert (tmp_path / "driver.log").read_text() == "from a\nfrom b\n"
+    assert capsys.readouterr().err == "after\n"
 
 
 def test_the_notes_say_what_a_cell_is_and_which_tasks_are_at_a_bound():
