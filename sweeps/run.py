@@ -57,7 +57,11 @@ from sweeps.space import (  # noqa: E402
     expand_trials,
     parse_grids,
 )
-from sweeps.tune_state import put_trials_in_plan_order, tune_state_saved  # noqa: E402
+from sweeps.tune_state import (  # noqa: E402
+    fit_through_memory_kills,
+    put_trials_in_plan_order,
+    tune_state_saved,
+)
 from tracking.mlflow_logger import TrackingError, make_client  # noqa: E402
 from tracking.ui import ui_lines  # noqa: E402
 
@@ -411,12 +415,15 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
         quiet = driver_log(log, f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} driver "
                                 f"{os.getpid()}: {' '.join(sys.argv)}{workers}\n")
     with quiet:
-        resumed = args.resume and tune_state_saved(storage / name)
-        if resumed:
+        def restored_tuner() -> tune.Tuner:
             put_trials_in_plan_order(storage / name, [t.key for t in trials])
             with callback.restoring():  # the restored callbacks log where this command says
-                tuner = tune.Tuner.restore(str(storage / name), runnable,
-                                           resume_unfinished=True, resume_errored=True)
+                return tune.Tuner.restore(str(storage / name), runnable,
+                                          resume_unfinished=True, resume_errored=True)
+
+        resumed = args.resume and tune_state_saved(storage / name)
+        if resumed:
+            tuner = restored_tuner()
         else:  # a new sweep, or one whose driver was killed before Tune saved its state
             space = {"spec": tune.grid_search([t.as_dict() for t in trials]),
                      "cpus": args.cpus_per_trial, "eval_workers": args.eval_workers}
@@ -433,9 +440,10 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
                     callbacks=[callback, live, *loggers], progress_reporter=reporter,
                     failure_config=tune.FailureConfig(max_failures=args.max_failures),
                     checkpoint_config=tune.CheckpointConfig(num_to_keep=2)))
-        grid = tuner.fit()
+        grid, restored = fit_through_memory_kills(tuner, restored_tuner, storage / name,
+                                                  retries=max(args.max_failures, 1))
     results = [grid[i] for i in range(len(grid))]
-    if resumed:  # what a driver killed before lost, from Ray's storage
+    if resumed or restored:  # what a driver killed before lost, from Ray's storage
         callback.reconcile(results)
     by_key = {t.key: t for t in trials}
     rows: list[tuple[TrialSpec, dict[str, Any], Any]] = []

@@ -25,6 +25,7 @@ from sweeps.outcome import sweep_exit_code
 from sweeps.search import SEARCH_ABLATION, GroupSpec, SearchPlan
 from sweeps.searchers import SchedulerState, domain, scheduler, searcher
 from sweeps.space import TrialSpec
+from sweeps.tune_state import fit_through_memory_kills
 from tracking import schema
 from tracking.mlflow_logger import MlflowLogger, find_or_create_run, git_commit
 
@@ -184,14 +185,16 @@ def tune_search(args: argparse.Namespace, plan: Any, storage: Path, report_dir: 
     runnable = tune.with_resources(trainable or train_group, resources)
     os.environ["RAY_AIR_NEW_OUTPUT"] = "0"  # the classic trial table, with chosen columns
     os.environ["TUNE_DISABLE_AUTO_CALLBACK_LOGGERS"] = "1"  # the loggers are build_tuner's
-    if args.resume:
+    def restored_tuner() -> tune.Tuner:
         with callback.restoring():  # the restored callbacks log where this command says
-            tuner = tune.Tuner.restore(str(storage / plan.experiment), runnable,
-                                       resume_unfinished=True, resume_errored=True)
-    else:
-        tuner = build_tuner(args, search, plan.experiment, storage, runnable, callback)
+            return tune.Tuner.restore(str(storage / plan.experiment), runnable,
+                                      resume_unfinished=True, resume_errored=True)
+
+    tuner = (restored_tuner() if args.resume
+             else build_tuner(args, search, plan.experiment, storage, runnable, callback))
     started = time.time()
-    results = tuner.fit()
+    results, _ = fit_through_memory_kills(tuner, restored_tuner, storage / plan.experiment,
+                                          retries=max(args.max_failures, 1))
     rows = []
     # ignore: ResultGrid has no __iter__; it iterates through __getitem__, which mypy ignores
     for result in results:  # type: ignore[attr-defined]

@@ -6,15 +6,23 @@ seed side by side). A restored one adds them in the order of the state file, whi
 from a set: an arbitrary order, so a restored sweep stopped again could leave one algo's seeds
 done and the other's not started. Before a restore the state's trials are put back in the
 plan's order.
+
+Ray's memory monitor kills a trial's process when the node runs short of memory, and Tune
+(2.5x) lets that ``OutOfMemoryError`` out of ``tuner.fit()`` instead of failing the one trial:
+``fit_through_memory_kills`` resumes the sweep from the saved state then, as ``--resume`` would.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
-__all__ = ["put_trials_in_plan_order", "tune_state_saved"]
+__all__ = ["fit_through_memory_kills", "killed_for_memory", "put_trials_in_plan_order",
+           "tune_state_saved"]
 
 STATE_FILES = "experiment_state-*.json"
 
@@ -49,3 +57,38 @@ def put_trials_in_plan_order(folder: Path, keys: list[str]) -> None:
             scratch = path.with_name(path.name + ".reordered")
             scratch.write_text(json.dumps(state))
             os.replace(scratch, path)
+
+
+def killed_for_memory(error: BaseException) -> bool:
+    """Whether ``error``, or an error it was raised from, is Ray's ``OutOfMemoryError`` (its
+    memory monitor killed a worker)."""
+    from ray.exceptions import OutOfMemoryError
+
+    seen: BaseException | None = error
+    while seen is not None:
+        if isinstance(seen, OutOfMemoryError):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
+
+
+def fit_through_memory_kills(tuner: Any, restore: Callable[[], Any], folder: Path,
+                             retries: int) -> tuple[Any, bool]:
+    """``tuner.fit()``'s results, and whether they came from a restored tuner: a fit that a
+    memory kill ends is resumed from the state Tune saved in ``folder`` (``restore()`` gives the
+    restored tuner), the killed trial starting again from its last checkpoint, at most
+    ``retries`` times. Any other error, a kill before Tune saved its state and the kill after the
+    last retry end the sweep (``--resume`` continues it)."""
+    restored, retry = False, 0
+    while True:
+        try:
+            return tuner.fit(), restored
+        except Exception as error:
+            if retry == retries or not killed_for_memory(error) or not tune_state_saved(folder):
+                raise
+        retry += 1
+        print(f"Ray's memory monitor killed a trial's process (the node ran short of memory): "
+              f"resuming the sweep from its saved state (retry {retry} of {retries}); if it "
+              f"recurs, run fewer trials at a time (a larger --cpus-per-trial) or free memory",
+              file=sys.stderr, flush=True)
+        tuner, restored = restore(), True

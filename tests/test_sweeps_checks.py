@@ -87,6 +87,71 @@ def test_tune_state_trials_are_put_in_plan_order_and_the_rest_of_the_file_kept(t
     assert sorted(p.name for p in tmp_path.iterdir()) == [path.name, unknown.name]
 
 
+class FakeTuner:
+    """A tuner whose ``fit`` raises ``error`` (or returns its results), as Tune 2.61's does
+    when the memory monitor kills a trial's actor: a RuntimeError raised from the
+    OutOfMemoryError (``ray.air.execution._internal.actor_manager``)."""
+
+    def __init__(self, error=None):
+        self.error, self.fits = error, 0
+
+    def fit(self):
+        self.fits += 1
+        if self.error is None:
+            return ["results"]
+        raise self.error
+
+
+def memory_kill():
+    from ray.exceptions import OutOfMemoryError
+
+    try:
+        try:
+            raise OutOfMemoryError("Task was killed due to the node running low on memory.")
+        except OutOfMemoryError as kill:
+            raise RuntimeError(f"Caught unexpected exception: {kill}") from kill
+    except RuntimeError as error:
+        return error
+
+
+def test_a_memory_kill_resumes_the_sweep_from_tunes_state_and_other_errors_end_it(
+        tmp_path, capsys):
+    from sweeps.tune_state import fit_through_memory_kills, killed_for_memory
+
+    assert killed_for_memory(memory_kill()) and not killed_for_memory(RuntimeError("other"))
+    (tmp_path / "experiment_state-2026-12-24_19-00-00.json").write_text("{}")
+    restores = []
+
+    def restore():
+        restores.append(FakeTuner())
+        return restores[-1]
+
+    killed = FakeTuner(memory_kill())
+    assert fit_through_memory_kills(killed, restore, tmp_path, retries=2) == (["results"], True)
+    assert killed.fits == 1 and [t.fits for t in restores] == [1]
+    assert "memory monitor killed a trial" in capsys.readouterr().err
+    fine = FakeTuner()
+    assert fit_through_memory_kills(fine, restore, tmp_path, retries=2) == (["results"], False)
+    assert len(restores) == 1  # no kill, no restore
+
+    def killed_again():
+        restores.append(FakeTuner(memory_kill()))
+        return restores[-1]
+
+    restores.clear()
+    with pytest.raises(RuntimeError):  # the kill after the last retry ends the sweep
+        fit_through_memory_kills(FakeTuner(memory_kill()), killed_again, tmp_path, retries=2)
+    assert len(restores) == 2
+    with pytest.raises(RuntimeError, match="other"):  # any other error ends it at once
+        fit_through_memory_kills(FakeTuner(RuntimeError("other")), restore, tmp_path, retries=2)
+    assert len(restores) == 2
+    unsaved = tmp_path / "unsaved"
+    unsaved.mkdir()
+    with pytest.raises(RuntimeError):  # killed before Tune saved a state: nothing to resume
+        fit_through_memory_kills(FakeTuner(memory_kill()), restore, unsaved, retries=2)
+    assert len(restores) == 2
+
+
 def test_grid_and_set_values_are_validated_before_anything_runs():
     suite = get_suite("metaworld")
     with pytest.raises(ConfigError, match="lam must be in"):
