@@ -18,7 +18,7 @@ A campaign file::
     ablation = "none"
     set = { policy = "gaussian" }     # --set name=value
     grid = { sigma = [0.005, 0.01] }  # --grid name=v1,v2
-    # or a search (sweeps/search.py): search = "random" | "optuna", space = { sigma =
+    # or a search (sweeps/search/plan.py): search = "random" | "optuna", space = { sigma =
     # "loguniform:0.005:0.08", hidden = "choice:256,256;1024,1024" }, num_samples = 20,
     # max_concurrent, search_seed, objective = "mean" | "iqm", scheduler = "asha",
     # grace_period, reduction_factor
@@ -56,7 +56,7 @@ __all__ = ["CAMPAIGNS_DIR", "Campaign", "CampaignArchive", "CampaignState", "Cam
 
 CAMPAIGNS_DIR = Path(__file__).resolve().parent / "campaigns"
 _TOP_KEYS = {"description", "defaults", "sweep"}
-# A search's options (sweeps/search.py), as --search, --num-samples, ...; space is a table
+# A search's options (sweeps/search/plan.py), as --search, --num-samples, ...; space is a table
 _SEARCH_KEYS = ("search", "space", "num_samples", "max_concurrent", "search_seed", "objective",
                 "scheduler", "grace_period", "reduction_factor")
 _SWEEP_KEYS = {"name", "suite", "tasks", "algos", "ablation", "seeds", "profile", "set", "grid",

@@ -9,7 +9,7 @@ from typing import NoReturn
 from preforl.catalog import PROFILES, SUITES
 from preforl.config import at_least
 from preforl.errors import ConfigError
-from sweeps.search import add_search_arguments
+from sweeps.search.plan import add_search_arguments
 from sweeps.space import ABLATIONS
 from tracking.mlflow_logger import DEFAULT_TRACKING_URI
 
@@ -86,7 +86,7 @@ def parser(kind: type[argparse.ArgumentParser] = argparse.ArgumentParser
                         "(a group-sequential rule: tracking/inference/sequential.py)")
     p.add_argument("--max-seeds", type=at_least(2), default=10,
                    help="with --until-decided: the most seeds a setting gets (default 10)")
-    add_search_arguments(p)  # --search, --space, --num-samples, ...: sweeps/search.py
+    add_search_arguments(p)  # --search, --space, --num-samples, ...: sweeps/search/plan.py
     p.add_argument("--tensorboard", action="store_true",
                    help="also write TensorBoard event files in each trial's folder")
     p.add_argument("--verbose", action="store_true",

@@ -14,13 +14,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from preforl.errors import PreforlError
+from sweeps.plan import SweepPlan
 from sweeps.space import TrialSpec
 from tracking import schema
 from tracking.tables import mean_std
 
 if TYPE_CHECKING:
     from sweeps.mlflow_callback import MlflowSweepCallback
-    from sweeps.run import SweepPlan
 
 __all__ = ["CAMPAIGN_RESULTS", "TABLE_METRICS", "CampaignContext", "format_table",
            "rebuild_command", "start_line", "sweep_callback", "sweep_description",

@@ -30,7 +30,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, cast
+from typing import Any, cast
 
 import filelock
 import gymnasium as gym
@@ -41,9 +41,7 @@ from preforl.data.synthetic import synthetic_dataset
 from preforl.evaluate import LocalExecutor, evaluate_policy
 from preforl.suites import Suite
 from preforl.trainer import Trainer
-
-if TYPE_CHECKING:
-    from sweeps.run import SweepPlan
+from sweeps.plan import SweepPlan
 
 __all__ = ["Calibration", "Estimate", "NotCalibrated", "calibrate", "estimate_plans", "hours_text",
            "record_trial"]

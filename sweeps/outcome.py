@@ -1,5 +1,5 @@
 """How a sweep ended, as its exit code: the one place both a grid (``sweeps/run.py``) and a
-search (``sweeps/search_tune.py``) turn Tune's results into 0, 1 or ``INTERRUPTED``.
+search (``sweeps/search/tuner.py``) turn Tune's results into 0, 1 or ``INTERRUPTED``.
 
 Tune returns normally after Ctrl-C, and the trials it returns then read as TERMINATED (it
 stops them on the way out), so an interrupted sweep is told apart from a finished one by the

@@ -32,7 +32,7 @@ from tracking.mlflow_logger import make_client, param_text
 from tracking.results import load_runs
 
 if TYPE_CHECKING:
-    from sweeps.run import SweepPlan
+    from sweeps.plan import SweepPlan
 
 __all__ = ["added_trials", "looks_of", "run_rounds", "sequential_table", "write_sequential_csv"]
 

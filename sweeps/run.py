@@ -13,16 +13,13 @@ import contextlib
 import os
 import sys
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from preforl.algorithms import get_algorithm  # noqa: E402
-from preforl.config import parse_assignments  # noqa: E402
 from preforl.errors import ConfigError, PreforlError  # noqa: E402
-from preforl.suites import Suite, get_suite  # noqa: E402
 from sweeps.cli import campaign_parser, parser  # noqa: E402
 from sweeps.describe import (  # noqa: E402
     TABLE_METRICS,
@@ -35,6 +32,7 @@ from sweeps.describe import (  # noqa: E402
     write_report,
 )
 from sweeps.outcome import INTERRUPTED, sweep_exit_code  # noqa: E402
+from sweeps.plan import SweepPlan, plan_sweep  # noqa: E402
 from sweeps.preflight import (  # noqa: E402
     check_datasets,
     checked_tracking_uri,
@@ -45,18 +43,7 @@ from sweeps.preflight import (  # noqa: E402
     worker_logs,
     writable_folder,
 )
-from sweeps.search import (  # noqa: E402
-    check_grid_arguments,
-    plan_search,
-    planned_runs,
-)
-from sweeps.space import (  # noqa: E402
-    DEFAULT_SEEDS,
-    QUICK_TASKS,
-    TrialSpec,
-    expand_trials,
-    parse_grids,
-)
+from sweeps.space import TrialSpec  # noqa: E402
 from sweeps.tune_state import (  # noqa: E402
     fit_through_memory_kills,
     put_trials_in_plan_order,
@@ -70,7 +57,7 @@ if TYPE_CHECKING:
 
     from sweeps.campaign import CampaignArchive
 
-__all__ = ["SweepPlan", "main", "parser", "plan_sweep", "run_campaign", "run_sweep"]
+__all__ = ["main", "parser", "run_campaign", "run_sweep"]
 
 
 def main(argv: list[str] | None = None, trainable: Any = None) -> int:
@@ -86,62 +73,6 @@ def main(argv: list[str] | None = None, trainable: Any = None) -> int:
     except PreforlError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-
-
-@dataclass(frozen=True)
-class SweepPlan:
-    """A validated sweep: every trial's config has been built."""
-
-    suite: Suite
-    tasks: list[str]
-    trials: list[TrialSpec]
-    experiment: str
-    search: Any = None  # --search random|optuna: its sweeps.search.SearchPlan (trials: planned)
-    round: int = 0  # --until-decided: the round of added seeds these trials are (0: the sweep's)
-    # --until-decided: every trial its rounds could add, to --max-seeds (the most it can take)
-    most: tuple[TrialSpec, ...] = ()
-
-    @property
-    def state_name(self) -> str:
-        """The Ray storage folder and MLflow parent run of these trials: a round's its own,
-        its runs in the sweep's experiment."""
-        return f"{self.experiment}-round{self.round}" if self.round else self.experiment
-
-
-def plan_sweep(args: argparse.Namespace) -> SweepPlan:
-    suite = get_suite(args.suite)
-    tasks = (args.tasks.split(",") if args.tasks else
-             list(QUICK_TASKS.get(suite.name, suite.listed_tasks()[:2])) if args.profile == "quick"
-             else list(suite.listed_tasks()))  # minari has no list: it asks for --tasks
-    algos = (args.algos or ("preforl,bc" if args.ablation == "none" else "preforl")).split(",")
-    for algo in algos:  # a built-in, an entry point or MODULE:CLASS; a bad one fails here
-        get_algorithm(algo)
-    if args.search != "grid" and args.until_decided:
-        raise ConfigError("--until-decided adds seeds to a grid's compared settings; a search "
-                          "(--search) picks configurations instead: drop one of them")
-    if args.search != "grid":  # a search of --space, each configuration over seeds: sweeps/search.py
-        search = plan_search(args, suite, tasks, algos, DEFAULT_SEEDS[args.profile]
-                             if args.seeds is None else args.seeds)
-        return SweepPlan(suite, tasks, planned_runs(search), args.experiment or
-                         f"{suite.name}-{args.search}-{args.profile}", search)
-    check_grid_arguments(args)
-    if args.until_decided:
-        from sweeps.rounds import looks_of
-
-        looks_of(args)  # a bad --max-seeds fails here, before Ray
-    trials = expand_trials(
-        suite, tasks=tasks, algos=algos, seeds=DEFAULT_SEEDS[args.profile] if args.seeds is None
-        else args.seeds, profile=args.profile, ablation=args.ablation,
-        overrides=parse_assignments(args.set), grids=parse_grids(args.grid),
-        eval_episodes=args.eval_episodes)
-    experiment = args.experiment or f"{suite.name}-{args.ablation}-{args.profile}"
-    most: tuple[TrialSpec, ...] = ()
-    if args.until_decided:
-        most = tuple(expand_trials(
-            suite, tasks=tasks, algos=algos, seeds=args.max_seeds, profile=args.profile,
-            ablation=args.ablation, overrides=parse_assignments(args.set),
-            grids=parse_grids(args.grid), eval_episodes=args.eval_episodes))
-    return SweepPlan(suite, tasks, trials, experiment, most=most)
 
 
 def _tune_rounds(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: Path,
@@ -369,8 +300,8 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
     line (its estimated wall time), then a live line per trial when it changes; Tune's own
     output goes to ``driver.log`` in the sweep's Ray folder (``sweeps/live.py``), unless
     ``--verbose``."""
-    if plan.search is not None:  # --search random|optuna: sweeps/search_tune.py
-        from sweeps.search_tune import tune_search
+    if plan.search is not None:  # --search random|optuna: sweeps/search/tuner.py
+        from sweeps.search.tuner import tune_search
 
         return tune_search(args, plan, storage, report_dir, tracking_uri, trainable)
     import ray

@@ -170,8 +170,9 @@ def test_the_estimate_uses_what_finished_trials_of_a_kind_took(tmp_path, monkeyp
     over their steps; per episode, their evaluation seconds times the jobs that played them
     over their episodes. The estimate of a trial is then hand-checkable, and no probe runs."""
     from preforl.trainer import Trainer
+    from sweeps.cli import parser
     from sweeps.estimate import TRIAL_START_S, calibrate, record_trial
-    from sweeps.run import parser, plan_sweep
+    from sweeps.plan import plan_sweep
 
     monkeypatch.setenv("PREFORL_CACHE", str(tmp_path / "cache"))
     args = parser().parse_args(["--suite", "metaworld", "--tasks", "button-press", "--algos",

@@ -15,8 +15,9 @@ from preforl.data import metaworld as mw
 from preforl.errors import ConfigError, DatasetError
 from preforl.run import load_dataset, train_run
 from preforl.suites import get_suite
+from sweeps.cli import parser
+from sweeps.plan import plan_sweep
 from sweeps.preflight import generated_datasets
-from sweeps.run import parser, plan_sweep
 from tests.conftest import make_toy_dataset
 
 TASK = "door-open"
@@ -199,8 +200,8 @@ def test_the_dry_run_lists_the_datasets_the_trials_will_make(root, capsys, monke
 
 
 def test_a_search_trial_gives_each_seed_its_own_dataset(monkeypatch):
-    from sweeps import grouped
-    from sweeps.search import GroupSpec
+    from sweeps.search import grouped
+    from sweeps.search.plan import GroupSpec
 
     loaded = []
 

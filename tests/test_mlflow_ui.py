@@ -13,8 +13,9 @@ from types import SimpleNamespace
 
 import pytest
 
+from sweeps.cli import parser
 from sweeps.describe import CampaignContext, sweep_callback, sweep_description
-from sweeps.run import parser, plan_sweep
+from sweeps.plan import plan_sweep
 from tests.servers import mlflow_server  # noqa: F401
 from tracking import schema
 from tracking.mlflow_logger import experiment_id, make_client

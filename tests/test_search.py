@@ -1,4 +1,4 @@
-"""Searches (sweeps/search.py, sweeps/searchers.py, sweeps/search_tune.py, sweeps/grouped.py):
+"""Searches (sweeps/search/: plan.py, searchers.py, tuner.py, grouped.py):
 spaces validated before Ray starts, configurations named from their values, searchers that
 resume where they stopped, and the trainable that trains a configuration's seeds in turn. The
 searches on local 2-core Ray are in tests/test_search_runs.py."""
@@ -9,9 +9,11 @@ import pytest
 import torch
 
 from preforl.suites import get_suite
-from sweeps.run import main, parser, plan_sweep
-from sweeps.search import GroupSpec
-from sweeps.search_space import parse_space
+from sweeps.cli import parser
+from sweeps.plan import plan_sweep
+from sweeps.run import main
+from sweeps.search.plan import GroupSpec
+from sweeps.search.space import parse_space
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = ["--suite", "metaworld", "--tasks", "button-press", "--profile", "quick",
@@ -167,7 +169,7 @@ def test_asha_rungs_are_saved_and_restored_by_the_scheduler_state_callback():
 
     from ray.tune.schedulers import ASHAScheduler, TrialScheduler
 
-    from sweeps.searchers import SchedulerState
+    from sweeps.search.searchers import SchedulerState
 
     def asha():
         return ASHAScheduler(time_attr="step", metric="objective", mode="max", max_t=40,
@@ -226,7 +228,7 @@ def test_the_objective_pools_tasks_and_seeds_on_each_suites_scale():
 
 # -- searchers: deterministic, distinct, restorable -------------------------------------------
 def tune_space(search_plan):
-    from sweeps.searchers import domain
+    from sweeps.search.searchers import domain
 
     return {"group": search_plan.group.as_dict(), "cpus": 1, "eval_workers": 1,
             **{n: domain(d) for n, d in search_plan.space.items()}}
@@ -243,7 +245,7 @@ def suggest_keys(searcher, search_plan, n, start=0):
 
 @pytest.mark.parametrize("kind", ["random", "optuna"])
 def test_a_restored_searcher_suggests_what_a_straight_one_would(kind, tmp_path):
-    from sweeps.searchers import searcher
+    from sweeps.search.searchers import searcher
 
     search_plan = plan([*SEARCH, "--search", kind, "--search-seed", "3"]).search
     space = tune_space(search_plan)
@@ -276,7 +278,7 @@ def test_a_restored_searcher_suggests_what_a_straight_one_would(kind, tmp_path):
 def test_no_configuration_is_suggested_twice_and_invalid_ones_are_skipped():
     from ray.tune.search import Searcher
 
-    from sweeps.searchers import searcher
+    from sweeps.search.searchers import searcher
 
     search_plan = plan([*BASE, "--search", "random", "--space", "sigma=choice:0.01,0.05",
                         "k=choice:20,50", "window=choice:40,60", "--num-samples", "20"]).search
@@ -298,7 +300,7 @@ def test_no_configuration_is_suggested_twice_and_invalid_ones_are_skipped():
 # -- the trainable: seeds in turn, each as it would train alone --------------------------------
 def test_a_configuration_trains_each_seed_exactly_as_alone_and_resumes(monkeypatch, tmp_path):
     from preforl.trainer import Trainer
-    from sweeps import grouped
+    from sweeps.search import grouped
     from tests.conftest import make_toy_dataset
 
     dataset = make_toy_dataset()

@@ -71,7 +71,7 @@ def test_optuna_search_runs_and_logs_its_configurations(local_ray, tmp_path):
 def sigma_scored_trainable(trial):
     """train_group, but a configuration's evaluation score is 100 - 200 sigma (no episodes):
     a sigma of half the action range scores 0, the paper's 0.01 scores 98."""
-    from sweeps import grouped
+    from sweeps.search import grouped
 
     def evaluator(suite, task, config, executor=None, jobs=1):
         return lambda policy: {"score": 100.0 - 200.0 * config.sigma}
@@ -114,7 +114,7 @@ def test_asha_stops_a_clearly_bad_configuration_and_says_so(local_ray, tmp_path,
 @pytest.mark.parametrize("stop", [  # Ctrl-C's path is the longer one: slow (pytest -m slow)
     signal.SIGKILL, pytest.param(signal.SIGINT, marks=pytest.mark.slow)], ids=["SIGKILL", "SIGINT"])
 def test_a_killed_search_resumes_with_its_searcher_and_one_run_per_member(tmp_path, stop):
-    from sweeps.searchers import searcher
+    from sweeps.search.searchers import searcher
 
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     env = driver_env(tmp_path)

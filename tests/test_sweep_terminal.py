@@ -12,9 +12,10 @@ from types import SimpleNamespace
 import pytest
 
 from sweeps import estimate, live
+from sweeps.cli import parser
 from sweeps.describe import CAMPAIGN_RESULTS, start_line, table_notes
 from sweeps.live import LiveView, driver_log
-from sweeps.run import parser, plan_sweep
+from sweeps.plan import plan_sweep
 from tests.conftest import ROOT, driver_env
 from tests.test_sweeps import LOCAL
 

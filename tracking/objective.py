@@ -9,7 +9,7 @@ all (task, seed) runs are pooled and reduced by ``mean`` or ``iqm`` (interquarti
 ``tracking.inference.aggregates.iqm``); ``group_score_ci`` adds a 95% stratified-bootstrap interval (seeds
 resampled within each task).
 
-Used by the search trainable (``sweeps/grouped.py``, the objective its searcher sees) and by
+Used by the search trainable (``sweeps/search/grouped.py``, the objective its searcher sees) and by
 the report's search section, so both compute the same number.
 """
 

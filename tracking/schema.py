@@ -27,7 +27,7 @@ PROFILE = "profile"
 SWEPT = "swept"  # the hyperparameters the sweep varies, comma-separated
 GIT_COMMIT = "git_commit"
 ERROR = "error"  # a failed trial's last error
-# A search's member runs (sweeps/search.py): the configuration they belong to, and where the
+# A search's member runs (sweeps/search/plan.py): the configuration they belong to, and where the
 # scheduler stopped it early (such runs are FINISHED but never counted as run to the end).
 CONFIG = "config"  # the configuration's name, shared by its (task, seed) runs
 STOPPED_BY = "stopped_by"  # the scheduler that stopped the configuration early (asha)

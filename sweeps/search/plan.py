@@ -1,13 +1,13 @@
 """Searches beyond grids, planned and validated before Ray starts.
 
 ``--search random|optuna`` with one ``--space NAME=DIST`` per searched hyperparameter (the
-syntax: ``sweeps/search_space.py``). Values are typed and checked like ``--set``: both bounds,
+syntax: ``sweeps/search/space.py``). Values are typed and checked like ``--set``: both bounds,
 the middle of a range and every choice must make a valid config, so a bad space fails here
 with one line, not in a trial.
 
 A search trial is one *configuration* (a point of the space), trained on every task and seed
 of the sweep (``GroupSpec.members``: ``--tasks`` x ``--seeds`` runs) in turn inside the trial
-(``sweeps/grouped.py``); the searcher and the scheduler see its score over them
+(``sweeps/search/grouped.py``); the searcher and the scheduler see its score over them
 (``tracking.objective``: the mean or IQM of the per-suite-normalised scores), reported at every
 evaluation point. MLflow still gets one child run per (configuration, task, seed), tagged
 ``config`` with the configuration's name.
@@ -17,7 +17,7 @@ Names are derived from the sampled values, never random: a configuration is
 the first 8 hex digits of a SHA-1 of the exact values, so two configurations never share a
 name), a member run ``SUITE-TASK-ALGO-NAME=VALUE-...-DIGEST-seedN``.
 
-This module imports no Ray: ``sweeps/search_tune.py`` turns a ``SearchPlan`` into Tune's
+This module imports no Ray: ``sweeps/search/tuner.py`` turns a ``SearchPlan`` into Tune's
 search space, searcher and scheduler.
 """
 
@@ -34,7 +34,7 @@ from typing import Any
 from preforl.config import at_least, parse_assignments
 from preforl.errors import ConfigError
 from preforl.suites import Suite
-from sweeps.search_space import Dist, coerce, parse_space
+from sweeps.search.space import Dist, coerce, parse_space
 from sweeps.space import TrialSpec, key_part, show_value
 from tracking.objective import STATISTICS
 
@@ -129,7 +129,7 @@ class SearchPlan:
 
 def add_search_arguments(p: argparse.ArgumentParser) -> None:
     """The search options of ``sweeps/run.py``."""
-    g = p.add_argument_group("search (sweeps/search.py)")
+    g = p.add_argument_group("search (sweeps/search/plan.py)")
     g.add_argument("--search", choices=SEARCHES, default="grid",
                    help="grid: every --grid/--ablation combination (default); random or optuna "
                         "(Optuna's TPE): --num-samples configurations of the --space")

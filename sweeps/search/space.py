@@ -7,7 +7,7 @@
                        ``hidden=choice:256,256;1024,1024``)
 
 Names and syntax are checked here; whether the values make a valid config is checked by
-``sweeps/search.py``'s ``plan_search`` (with each ``Dist``'s ``probes``).
+``sweeps/search/plan.py``'s ``plan_search`` (with each ``Dist``'s ``probes``).
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """The search trainable: one Tune trial = one configuration, trained on each of its tasks and
-seeds in turn (``sweeps/search.py``: ``GroupSpec.members``), judged on its score over them.
+seeds in turn (``sweeps/search/plan.py``: ``GroupSpec.members``), judged on its score over them.
 
 Every member run trains to the next evaluation point, is evaluated, and hands the turn on;
 when all have, the trial reports the configuration's objective (``tracking.objective``: mean
@@ -28,7 +28,7 @@ from preforl.run import evaluator, load_dataset
 from preforl.seeding import rng_state, set_rng_state
 from preforl.suites import get_suite
 from preforl.trainer import Trainer
-from sweeps.search import GroupSpec
+from sweeps.search.plan import GroupSpec
 from sweeps.space import TrialSpec
 from sweeps.trainable import algorithm_on_worker, checkpoint_folder
 from tracking import schema
@@ -141,7 +141,7 @@ class GroupRun:
 
 
 def train_group(trial: dict[str, Any]) -> None:
-    """The Tune function trainable of a search (``sweeps/search_tune.py``)."""
+    """The Tune function trainable of a search (``sweeps/search/tuner.py``)."""
     import ray
     from ray import tune
 

@@ -1,5 +1,5 @@
-"""A search (``sweeps/search.py``'s ``SearchPlan``) on Ray Tune: the space as Tune domains,
-the searcher and scheduler (``sweeps/searchers.py``), the MLflow callback with one child run per
+"""A search (``sweeps/search/plan.py``'s ``SearchPlan``) on Ray Tune: the space as Tune domains,
+the searcher and scheduler (``sweeps/search/searchers.py``), the MLflow callback with one child run per
 member, and the closing table.
 """
 
@@ -19,11 +19,11 @@ from ray import tune
 
 from preforl.suites import get_suite
 from sweeps.describe import write_report
-from sweeps.grouped import OBJECTIVE, member_file
 from sweeps.mlflow_callback import MlflowSweepCallback, error_text
 from sweeps.outcome import sweep_exit_code
-from sweeps.search import SEARCH_ABLATION, GroupSpec, SearchPlan
-from sweeps.searchers import SchedulerState, domain, scheduler, searcher
+from sweeps.search.grouped import OBJECTIVE, member_file
+from sweeps.search.plan import SEARCH_ABLATION, GroupSpec, SearchPlan
+from sweeps.search.searchers import SchedulerState, domain, scheduler, searcher
 from sweeps.space import TrialSpec
 from sweeps.tune_state import fit_through_memory_kills
 from tracking import schema
@@ -156,7 +156,7 @@ def tune_search(args: argparse.Namespace, plan: Any, storage: Path, report_dir: 
     import ray
 
     from sweeps.executor import trial_resources
-    from sweeps.grouped import train_group
+    from sweeps.search.grouped import train_group
 
     search: SearchPlan = plan.search
     resources = trial_resources(args.cpus_per_trial, args.gpus_per_trial, args.eval_workers)
@@ -196,8 +196,7 @@ def tune_search(args: argparse.Namespace, plan: Any, storage: Path, report_dir: 
     results, _ = fit_through_memory_kills(tuner, restored_tuner, storage / plan.experiment,
                                           retries=max(args.max_failures, 1))
     rows = []
-    # ignore: ResultGrid has no __iter__; it iterates through __getitem__, which mypy ignores
-    for result in results:  # type: ignore[attr-defined]
+    for result in results:  # a ResultGrid iterates through __getitem__
         if result.config is None or "group" not in result.config:
             continue
         rows.append((result.config, result.metrics or {}, result.error))

@@ -1,4 +1,4 @@
-"""The searchers and scheduler of a search (``sweeps/search.py``'s ``SearchPlan``) on Ray Tune.
+"""The searchers and scheduler of a search (``sweeps/search/plan.py``'s ``SearchPlan``) on Ray Tune.
 
 Searchers: ``random`` draws each configuration independently (``RandomSearch``: the n-th
 draw depends only on ``--search-seed`` and n, so a resumed search draws what a straight one
@@ -22,8 +22,8 @@ from ray.tune.search import ConcurrencyLimiter, Searcher
 from ray.tune.search.variant_generator import parse_spec_vars
 
 from preforl.suites import get_suite
-from sweeps.search import GroupSpec, SearchPlan
-from sweeps.search_space import Dist
+from sweeps.search.plan import GroupSpec, SearchPlan
+from sweeps.search.space import Dist
 
 __all__ = ["DistinctSearch", "RandomSearch", "SchedulerState", "domain", "scheduler",
            "searcher"]
