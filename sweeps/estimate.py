@@ -10,7 +10,8 @@ at the trials' sizes, on this machine, from the best source there is:
    or setting (an episode's length is the task's and the policy's), else from those of the
    suite's other tasks (their mean: nearer a trained policy's episodes than a probe's);
 3. else, for what kin left unknown, a **probe** measured in this process and cached: a few
-   training steps on synthetic data and ``_PROBE_STEPS`` env steps of a random policy,
+   training steps on synthetic data (an image step on at most ``_PROBE_IMAGES`` frames, its
+   time scaled to the trial's batch) and ``_PROBE_STEPS`` env steps of a random policy,
    extrapolated to the episode's time limit (a random policy never succeeds early, so for
    tasks that end at success this is an upper bound, and a loose one: see docs/benchmarks.md).
 
@@ -48,6 +49,11 @@ __all__ = ["Calibration", "Estimate", "NotCalibrated", "calibrate", "estimate_pl
 
 TRIAL_START_S = 10.0  # an allowance for a trial's start: Ray worker, imports, dataset load
 _PROBE_STEPS = 20  # env steps timed per calibration episode
+# Images an image probe's training step encodes at most: the paper's MetaWorld step (64
+# segments of 100 frames through a ResNet-50) takes about 20 GB on a CPU, so the probe trains
+# on fewer segments and scales its step time by the segments' ratio (an encoder's time is
+# about linear in its batch at these sizes)
+_PROBE_IMAGES = 128
 
 
 _PROBE = ("step_seconds", "episode_seconds", "load")
@@ -138,9 +144,10 @@ def _probe(suite: Suite, task: str, config: TrainConfig, threads: int, entry: di
                                     failures=20 if config.algo == "cpl" or "state" in
                                     config.operators else 0,
                                     images=config.obs == "image")
-        trainer = Trainer.create(config.replace(eval_episodes=0, steps=10**6, pretrained=False),
-                                 dataset, device="cpu")
-        step = _time(trainer.train_step, minimum=3, seconds=1.0)
+        segments = probe_segments(config)
+        trainer = Trainer.create(config.replace(eval_episodes=0, steps=10**6, pretrained=False,
+                                                batch_size=segments), dataset, device="cpu")
+        step = _time(trainer.train_step, minimum=3, seconds=1.0) * config.batch_size / segments
         envs = 2 if config.obs == "image" else suite.eval_envs
         probe = functools.partial(_time_limited, make_env, _PROBE_STEPS)
         trainer.policy.eval()
@@ -244,6 +251,14 @@ def estimate_plans(plans: Sequence[SweepPlan], *, cpus_per_trial: int, eval_work
             estimate.sweep_trial_s[plan.experiment] = (
                 estimate.sweep_trial_s.get(plan.experiment, 0.0) + train_s + eval_s + TRIAL_START_S)
     return estimate
+
+
+def probe_segments(config: TrainConfig) -> int:
+    """The segments a probe's training step takes: the config's, but for images at most what
+    ``_PROBE_IMAGES`` frames make (one segment at least)."""
+    if config.obs != "image":
+        return config.batch_size
+    return max(1, min(config.batch_size, _PROBE_IMAGES // config.k))
 
 
 def _time_limited(make_env: Callable[[], gym.Env], steps: int) -> gym.Env:

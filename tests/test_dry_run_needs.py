@@ -92,3 +92,31 @@ def test_the_dry_run_names_the_published_datasets_not_on_disk(root, capsys, know
         (dataset,) = get_suite("adroit").published_ids(task)
         assert f"minari download {dataset}" in line
     assert str(root) in line
+
+
+def test_an_image_probe_trains_on_few_segments_and_scales_its_step_to_the_trials_batch(
+        weights, monkeypatch):
+    """The paper's image step (64 segments of 100 frames: about 20 GB on a CPU) is probed on
+    one segment (at most 128 frames), its time multiplied by 64; a state probe keeps its batch."""
+    from preforl.suites import get_suite
+    from preforl.trainer import Trainer
+
+    suite = get_suite("metaworld")
+    batches = []
+    create = Trainer.create
+
+    def recording_create(config, *args, **kwargs):
+        batches.append(config.batch_size)
+        return create(config.replace(encoder="conv", k=2, window=4, hidden=(8,)), *args,
+                      **kwargs)
+
+    monkeypatch.setattr(Trainer, "create", recording_create)
+    monkeypatch.setattr(estimate, "_time", lambda step, **kw: 0.5)  # a step timed at 0.5 s
+    paper = suite.config("paper", obs="image")
+    assert (paper.batch_size, paper.k, paper.encoder) == (64, 100, "resnet50")
+    assert estimate.probe_segments(paper) == 1
+    probe = estimate.calibrate(suite.for_obs("image"), "button-press", paper, 1)
+    assert batches == [1] and probe.step_seconds == pytest.approx(0.5 * 64)
+    state = suite.config("paper")
+    assert estimate.probe_segments(state) == 64
+    assert estimate.probe_segments(paper.replace(k=10)) == 12  # 128 // 10 frames' segments
