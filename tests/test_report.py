@@ -339,3 +339,26 @@ def test_html_renders_in_headless_chromium(store, tmp_path, browser_page):
     pixels = imread(shot)[..., :3]
     assert pixels.shape[0] > 1000 and np.std(pixels) > 0.05  # tables and figures, not blank
     assert problems == []
+
+
+def test_forest_labels_name_the_setting_that_tells_two_rows_apart():
+    """Two rows of one claim, comparison and scope from different sweeps: each label names
+    what its setting has that not every row shares; the shared part goes to the title once."""
+    from types import SimpleNamespace
+
+    from tracking.dashboard import row_labels
+
+    def row(setting):
+        return SimpleNamespace(claim=SimpleNamespace(id="bc-metaworld"), scope="soccer",
+                               comparison="PREFORL vs BC", setting_without_seeds=setting)
+
+    labels, shared = row_labels([
+        row("metaworld, obs=state, profile=quick, 50 episodes"),
+        row("metaworld, obs=state, profile=quick, policy=gaussian, 50 episodes")])
+    assert labels == ["bc-metaworld: PREFORL vs BC, soccer",
+                      "bc-metaworld: PREFORL vs BC, soccer [policy=gaussian]"]
+    assert shared == "metaworld, obs=state, profile=quick, 50 episodes"
+    labels, shared = row_labels([row("metaworld, profile=quick, k=1, window=1"),
+                                 row("metaworld, profile=quick, hidden=256,256")])
+    assert labels[0].endswith("[k=1, window=1]") and labels[1].endswith("[hidden=256,256]")
+    assert shared == "metaworld, profile=quick"

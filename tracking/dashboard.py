@@ -20,7 +20,8 @@ from tracking.inference.rows import ClaimRow
 from tracking.inference.scales import scale_of
 from tracking.inference.verdicts import NO_VERDICTS
 
-__all__ = ["FOREST", "dashboard_html", "dashboard_markdown", "forest_plot", "verdict_counts"]
+__all__ = ["FOREST", "dashboard_html", "dashboard_markdown", "forest_plot", "row_labels",
+           "verdict_counts"]
 
 FOREST = "claims_forest.png"
 COLOURS = {"reproduced": "#2e7d32", "not reproduced": "#c62828", "inconclusive": "#b8860b",
@@ -44,6 +45,20 @@ def _scaled(row: ClaimRow) -> tuple[float, float, float]:
     return factor * e.point, factor * e.low, factor * e.high
 
 
+def row_labels(rows: list[ClaimRow]) -> tuple[list[str], str]:
+    """Each row's label (claim, comparison, scope, and the parts of its setting that not every
+    row shares: what tells apart two rows of one claim made in different settings), and the
+    parts every row shares (the plot's title names them once)."""
+    parts = [row.setting_without_seeds.split(", ") for row in rows]
+    shared = [p for p in parts[0] if all(p in other for other in parts[1:])] if parts else []
+    labels = []
+    for row, own in zip(rows, parts, strict=True):
+        distinct = ", ".join(p for p in own if p not in shared)
+        labels.append(f"{row.claim.id}: {row.comparison}, {row.scope}"
+                      + (f" [{distinct}]" if distinct else ""))
+    return labels, ", ".join(shared)
+
+
 def forest_plot(rows: list[ClaimRow], path: Path) -> Path | None:
     """One line per row with runs: its effect and interval, coloured by verdict."""
     shown = [row for row in rows if row.effect is not None and row.verdict is not None]
@@ -63,8 +78,8 @@ def forest_plot(rows: list[ClaimRow], path: Path) -> Path | None:
                     ax.annotate("", xy=(edge, y), xytext=(edge - sign * 4, y),
                                 arrowprops={"arrowstyle": "->", "color": colour})
         ax.plot([max(min(point, _LIMIT), -_LIMIT)], [y], "o", color=colour, markersize=3.5)
-    labels = [f"{row.claim.id}: {row.comparison}, {row.scope}" for row in reversed(shown)]
-    ax.set_yticks(range(len(shown)), labels, fontsize=6)
+    labels, shared = row_labels(shown)
+    ax.set_yticks(range(len(shown)), labels[::-1], fontsize=6)
     ax.axvline(0.0, color="black", linewidth=0.7)
     ax.set_xlim(-_LIMIT, _LIMIT)
     ax.set_ylim(-0.7, len(shown) - 0.3)
@@ -73,7 +88,8 @@ def forest_plot(rows: list[ClaimRow], path: Path) -> Path | None:
     for kind, colour in COLOURS.items():
         ax.plot([], [], color=colour, linewidth=2, label=kind)
     ax.legend(fontsize=7, loc="lower right")
-    ax.set_title("Every claim row: effect and 95% interval, by verdict", fontsize=9)
+    ax.set_title("Every claim row: effect and 95% interval, by verdict"
+                 + (f"\n{shared}" if shared else ""), fontsize=9)
     fig.savefig(path, dpi=110)
     return path
 
@@ -85,7 +101,7 @@ def _counts_text(rows: list[ClaimRow]) -> str:
 
 def _settings(rows: list[ClaimRow]) -> list[str]:
     """The distinct settings (seeds aside) the rows come from."""
-    seen = dict.fromkeys(row.setting.split(", seeds")[0] for row in rows if row.effect is not None)
+    seen = dict.fromkeys(row.setting_without_seeds for row in rows if row.effect is not None)
     return list(seen)
 
 
