@@ -201,9 +201,12 @@ class LiveView(tune.Callback):
 
 
 def _at(spec: dict[str, Any], path: str) -> Any:
-    """The value at a trial table column's config path (``spec/task``, ``spec/swept/NAME``)."""
+    """The value at a trial table column's config path (``spec/task``, ``spec/swept/NAME``);
+    "-" where the trial has none (an algo without that grid name: the grid's baseline)."""
     value: Any = {"spec": spec}
     for part in path.split("/"):
+        if part not in value:
+            return "-"
         value = value[part]
     return value
 

@@ -6,6 +6,11 @@ folder names), never randomly, so that a resumed sweep and MLflow find the same 
 Every trial's config is built, and it and the task's data are validated (``Suite.check_run``),
 here, before Ray starts anything.
 
+A ``--grid`` or ``--set`` name that only some of the sweep's algos take (an algorithm's own
+hyperparameter, ``Algorithm.Hyperparameters``) applies to those; the others run once a seed
+and setting of the names they take, as the baseline of that grid. A name no algo takes is an
+error.
+
 Trials are listed (and so run) task by task, and within a task seed by seed, every grid value
 and algo of a seed next to each other: a sweep stopped part-way leaves each compared setting of
 its tasks with the same number of seeds, give or take one, rather than one algo's seeds all
@@ -113,20 +118,39 @@ def expand_trials(
         fixed["eval_episodes"] = eval_episodes
     names = list(grid)
     varying = [n for n in names if len(grid[n]) > 1]
-    trials = []
+    takes = _names_taken(algos, [*names, *fixed])
+    trials, keys = [], set()
     for task, seed, combo, algo in itertools.product(
         tasks, range(seeds), itertools.product(*(grid[n] for n in names)), algos
     ):
-        swept = dict(zip(names, combo, strict=True))
-        values = {**fixed, **swept, "algo": algo, "seed": seed}
-        shown = "-".join(f"{n}={show_value(swept[n])}" for n in varying)
+        swept = {n: v for n, v in zip(names, combo, strict=True) if n in takes[algo]}
+        values = {**{n: v for n, v in fixed.items() if n in takes[algo]}, **swept,
+                  "algo": algo, "seed": seed}
+        shown = "-".join(f"{n}={show_value(swept[n])}" for n in varying if n in swept)
         key = "-".join(part for part in (suite.name, key_part(task), algo, shown, f"seed{seed}")
                        if part)
+        if key in keys:  # an algo without some grid names: once for their values
+            continue
+        keys.add(key)
         spec = TrialSpec(key, suite.name, task, algo, seed, profile, ablation,
-                         {n: swept[n] for n in varying}, values)
+                         {n: swept[n] for n in varying if n in swept}, values)
         suite.check_run(task, spec.config(suite))  # every value and the data, before anything
         trials.append(spec)
     return trials
+
+
+def _names_taken(algos: list[str], names: list[str]) -> dict[str, set[str]]:
+    """For each algo, the ``names`` it is given: those it takes (TrainConfig's, its own
+    hyperparameters), and those no algo of the sweep takes (so that its config refuses them,
+    naming the valid ones)."""
+    from preforl.algorithms import get_algorithm, hyperparameters
+    from preforl.config import field_names
+
+    own = {algo: {f.name for f in hyperparameters(get_algorithm(algo))} for algo in algos}
+    shared = set(field_names())
+    taken_by_some = {n for n in names if n in shared or any(n in mine for mine in own.values())}
+    return {algo: {n for n in names if n in shared or n in own[algo] or n not in taken_by_some}
+            for algo in algos}
 
 
 def key_part(task: str) -> str:

@@ -281,3 +281,30 @@ def test_a_worker_that_cannot_import_the_algorithm_says_to_install_it_on_every_n
     error = run.data.tags["error"]
     assert f"no module named '{DRIVER_ONLY}'" in error, error
     assert "on a cluster, the algorithm's package must be installed on every node" in error, error
+
+
+def test_a_grid_over_one_algos_own_name_runs_the_others_once_as_its_baseline(
+        package, toy_metaworld):
+    """``--algos REF,bc --grid weight=0.5,1 --set weight=...``: the weighted BC at each value,
+    plain BC once a seed (it has no weight); a name no algo takes is still refused."""
+    from sweeps.space import expand_trials
+
+    def trials(algos, grids, overrides=None):
+        return expand_trials(suites.get_suite("metaworld"), tasks=["button-press"], algos=algos,
+                             seeds=2, profile="quick", ablation="none",
+                             overrides=overrides or {}, grids=grids)
+
+    expanded = trials([REFERENCE, "bc"], {"weight": (0.5, 1.0)})
+    assert [(t.algo, t.swept, t.seed) for t in expanded] == [
+        (REFERENCE, {"weight": 0.5}, 0), ("bc", {}, 0), (REFERENCE, {"weight": 1.0}, 0),
+        (REFERENCE, {"weight": 0.5}, 1), ("bc", {}, 1), (REFERENCE, {"weight": 1.0}, 1)]
+    assert "weight" not in expanded[1].values and expanded[1].key.endswith("-bc-seed0")
+    from sweeps.live import LiveView
+
+    view = LiveView(expanded, {t.key: 4 for t in expanded})  # the baseline's weight: "-"
+    assert [view.fixed[t.key][2] for t in expanded[:3]] == ["0.5", "-", "1.0"]
+    fixed = trials([REFERENCE, "bc"], {"sigma": (0.01, 0.1)}, {"weight": "0.25"})
+    assert {t.values.get("weight") for t in fixed if t.algo == REFERENCE} == {"0.25"}
+    assert all("weight" not in t.values for t in fixed if t.algo == "bc")
+    with pytest.raises(ConfigError, match="unknown hyperparameter weight"):
+        trials(["bc", "preforl"], {"weight": (0.5, 1.0)})
