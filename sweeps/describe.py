@@ -28,6 +28,7 @@ __all__ = ["CAMPAIGN_RESULTS", "TABLE_METRICS", "CampaignContext", "format_table
 
 # the campaign's report, where the quick profile's comparisons are made at scale
 CAMPAIGN_RESULTS = Path(__file__).resolve().parents[1] / "results" / "cpu" / "README.md"
+CAMPAIGN_FILE = Path(__file__).resolve().parent / "campaigns" / "cpu.toml"  # its campaign
 # the calibration sources of sweeps/estimate.py, as the first line names them
 _SOURCES = {"observed": "finished trials of their kind", "kin": "finished trials of kin kinds",
             "cached": "cached probes"}
@@ -141,14 +142,25 @@ def table_notes(rows: list[tuple[TrialSpec, dict[str, Any], Any]], suite: str) -
                                   and max(values) <= low + BOUND_MARGIN])}
     notes = [f"Each cell: the final {schema.SCORE} of a setting's trials, mean ± std over its "
              f"seeds; seeds: the trials that finished / all."]
+    pointer = (f"; the comparisons that do are the campaign's, in {CAMPAIGN_RESULTS}"
+               if suite in _campaign_suites() else "")
     for name, (bound, tasks) in at_bound.items():
         if tasks:
             notes.append(
                 f"{', '.join(sorted(tasks))}: every run scored within {BOUND_MARGIN:g} points of "
                 f"the score's {name} {bound:g}, so {'these tasks tell' if len(tasks) > 1 else 'it tells'}"
                 f" nothing about which setting is better (the claims give no verdict at a "
-                f"bound); the comparisons that do are the campaign's, in {CAMPAIGN_RESULTS}")
+                f"bound){pointer}")
     return notes
+
+
+def _campaign_suites() -> set[str]:
+    """The suites campaign ``cpu`` (``CAMPAIGN_RESULTS``) has sweeps of."""
+    import tomllib
+
+    with CAMPAIGN_FILE.open("rb") as file:
+        return {sweep["suite"] for sweep in tomllib.load(file).get("sweep", [])
+                if "suite" in sweep}
 
 
 def start_line(plan: SweepPlan, args: argparse.Namespace, cpus: int) -> str:

@@ -162,6 +162,8 @@ def test_the_notes_say_what_a_cell_is_and_which_tasks_are_at_a_bound():
     failed = [(t, m, "error" if (t.task, t.algo) == ("door-open", "bc") else None)
               for t, m, _ in rows]
     assert table_notes(failed, "metaworld")[1].startswith("door-open: every run")
+    # a suite the campaign has no sweep of: no pointer to it
+    assert table_notes(rows, "minari")[1].endswith("(the claims give no verdict at a bound)")
     # on the claims' scale: 1.5 goals an episode is most of the paper's PREFORL on umaze, far
     # from the floor of 0 goals
     _, maze = trials_of(["--suite", "maze2d", "--tasks", "umaze", "--profile", "quick"])
