@@ -65,6 +65,7 @@ class Report:
     claims: list[ClaimRow] = field(default_factory=list)
     coverage: Coverage = field(default_factory=dict)  # the rule's, measured on these runs
     forest: Path | None = None  # every claim row's effect and interval (the first screen)
+    experiments: tuple[str, ...] = ()  # what it was built from
 
     @property
     def markdown(self) -> Path:
@@ -92,7 +93,8 @@ def build_report(tracking_uri: str, experiments: list[str], out: str | Path, *,
     except OSError as error:
         raise PreforlError(f"cannot create --out {out} ({error.strerror}); pass a writable folder") \
             from None
-    report = Report(out, build_tables(runs.results), build_comparisons(runs.results), [], runs)
+    report = Report(out, build_tables(runs.results), build_comparisons(runs.results), [], runs,
+                    experiments=tuple(experiments))
     for suite in dict.fromkeys(r.suite for r in runs.results):
         path = training_curves(runs.results, suite, out / f"figure3_{suite}.png")
         if path:
@@ -110,7 +112,9 @@ def build_report(tracking_uri: str, experiments: list[str], out: str | Path, *,
         write_table_csv(table, out / f"{table.spec.name}.csv")
     if report.comparisons:
         write_comparisons_csv(report.comparisons, out / "comparisons.csv")
-    title = f"PREFORL report: {', '.join(experiments)}"
+    # one experiment names the report; several would fill its first screen: the summary lists them
+    title = (f"PREFORL report: {experiments[0]}" if len(experiments) == 1
+             else f"PREFORL report: {len(experiments)} experiments")
     report.markdown.write_text(_markdown(report, title, tracking_uri))
     report.html.write_text(_html(report, title, tracking_uri))
     add_search_sections(client, runs, out, report.markdown, report.html)  # search sweeps' section
@@ -127,8 +131,11 @@ def _summary(report: Report, tracking_uri: str) -> list[str]:
     skipped = runs.skipped_text
     shown = {t.spec.number for t in report.tables}
     missing = [str(n) for n in dict.fromkeys(s.number for s in TABLES) if n not in shown]
+    experiments = report.experiments
     lines = [f"Built {datetime.now(UTC):%Y-%m-%d %H:%M} UTC from {tracking_uri}: "
-             f"{len(runs.results)} finished trial runs" + (f" (left out: {skipped})" if skipped else "")
+             f"{len(runs.results)} finished trial runs"
+             + (f" of experiments {', '.join(experiments)}" if len(experiments) > 1 else "")
+             + (f" (left out: {skipped})" if skipped else "")
              + ". Scores are each run's last `eval/score`"
              + "".join(f"; {suite}: {get_spec(suite).headline}"
                        for suite in sorted({r.suite for r in runs.results})) + "."]
