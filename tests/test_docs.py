@@ -17,6 +17,10 @@
     block is a campaign file and must load as one, each sweep's options parsing as
     ``sweeps/run.py``'s. Every code block must name its language, so none goes unread.
 
+    A block whose first line is ``# file: PATH`` is a tutorial's file (docs/extending.md):
+    not a campaign file, and ``python PATH`` runs the page's own script, whose flags are not
+    this project's. tests/test_extending.py writes those files and runs the page's commands.
+
     Not checked, by nature: ``python -m pytest ...`` (pytest's command line, not this
     project's), and an inline span with no option (``python -m preforl`` names a command).
 
@@ -40,8 +44,6 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
-# Pages another engineer writes later: a link to one is checked once it exists.
-PENDING = {ROOT / "docs" / "extending.md"}
 SHELL_BLOCKS = {"bash", "sh", "shell", "console"}
 PLACEHOLDER = re.compile(r"[A-Z][A-Z0-9_]*")  # NAME, N, DIR, URI, HOST, BUCKET ...
 SEPARATORS = {"&&", "||", ";", "|"}
@@ -130,8 +132,6 @@ def test_relative_links_resolve(page: Path) -> None:
             continue  # a web address or mailto: not this repository's
         path, _, anchor = target.partition("#")
         resolved = (page.parent / path).resolve() if path else page
-        if resolved in PENDING and not resolved.exists():
-            continue
         if not resolved.exists():
             broken.append(f"line {number}: {target}: no {resolved.relative_to(ROOT)}")
         elif anchor and resolved.suffix == ".md" and anchor not in anchors(resolved):
@@ -249,6 +249,20 @@ def _blocks() -> list[Block]:
     return [block for page in PAGES for block in _split(page)[1]]
 
 
+FILE_LINE = re.compile(r"^# file: (\S+)$")  # a tutorial's file (docs/extending.md), to write
+
+
+def file_name(block: Block) -> str | None:
+    """The path a block's first line names (``# file: PATH``): the block is that file's text,
+    not a campaign file or a command (tests/test_extending.py writes it)."""
+    match = FILE_LINE.match(block.text.partition("\n")[0])
+    return match.group(1) if match else None
+
+
+def _page_files(page: Path) -> set[str]:
+    return {name for block in _split(page)[1] if (name := file_name(block))}
+
+
 def _commands() -> list[Command]:
     commands: list[Command] = []
     for block in _blocks():
@@ -305,7 +319,7 @@ def _preforl_parser() -> argparse.ArgumentParser:
 def _parser_for(tokens: tuple[str, ...]) -> tuple[argparse.ArgumentParser | None, list[str]]:
     """The parser of a ``python`` command line and the arguments it gets; None for pytest's
     own command line (not this project's)."""
-    if tokens[1] == "sweeps/run.py":
+    if re.fullmatch(r"(\$\{?\w+\}?/)?sweeps/run.py", tokens[1]):  # or $PREFORL/sweeps/run.py
         from sweeps.cli import parser
 
         return parser(), list(tokens[2:])
@@ -346,6 +360,8 @@ def test_command_parses(command: Command) -> None:
                    and f'"{t.partition("=")[0]}"' not in source]
         assert not unknown, f"{command}: {tokens[1]} has no option {', '.join(unknown)}"
         return
+    if tokens[1] in _page_files(command.block.page):
+        return  # the page's own script (its files are run by tests/test_extending.py)
     parser, args = _parser_for(tokens)
     if parser is None:
         return
@@ -358,7 +374,7 @@ def test_command_parses(command: Command) -> None:
             assert asked_help and exit_.code == 0, f"{command}\n{err.getvalue()}"
 
 
-@pytest.mark.parametrize("block", [b for b in _blocks() if b.lang == "toml"],
+@pytest.mark.parametrize("block", [b for b in _blocks() if b.lang == "toml" and not file_name(b)],
                          ids=lambda b: f"{b.page.relative_to(ROOT)}:{b.line}")
 def test_campaign_file_loads(block: Block, tmp_path: Path) -> None:
     from sweeps.campaign import load_campaign
