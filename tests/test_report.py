@@ -362,3 +362,17 @@ def test_forest_labels_name_the_setting_that_tells_two_rows_apart():
                                  row("metaworld, profile=quick, hidden=256,256")])
     assert labels[0].endswith("[k=1, window=1]") and labels[1].endswith("[hidden=256,256]")
     assert shared == "metaworld, profile=quick"
+    # values that differ are named; parts only some rows have, not when those already tell
+    # the rows apart; a row alone in its claim, comparison and scope has no suffix
+    labels, _ = row_labels([
+        row("metaworld, obs=state, 50 episodes, operators=action, steps=15000"),
+        row("metaworld, obs=state, 50 episodes, operators=action, steps=3000"),
+        row("metaworld, obs=state, 50 episodes, operators=action+state, steps=3000"),
+        row("metaworld-full-demos, obs=state, 50 episodes")])
+    assert [label.partition("[")[2] for label in labels] == [
+        "metaworld, operators=action, steps=15000]", "metaworld, operators=action, steps=3000]",
+        "metaworld, operators=action+state, steps=3000]", "metaworld-full-demos]"]
+    alone = SimpleNamespace(claim=SimpleNamespace(id="lambda"), scope="soccer",
+                            comparison="λ=1 vs λ=0.5",
+                            setting_without_seeds="metaworld, policy=gaussian")
+    assert row_labels([alone, row("metaworld")])[0][0] == "lambda: λ=1 vs λ=0.5, soccer"

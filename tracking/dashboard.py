@@ -45,17 +45,47 @@ def _scaled(row: ClaimRow) -> tuple[float, float, float]:
     return factor * e.point, factor * e.low, factor * e.high
 
 
+def _setting_parts(setting: str) -> dict[str, str]:
+    """A setting's parts by what they set: ``suite`` for its first, the name of a
+    ``name=value``, else the part's last word (``50 episodes``: ``episodes``)."""
+    parts = setting.split(", ")
+    named = {"suite": parts[0]}
+    for part in parts[1:]:
+        named[part.partition("=")[0] if "=" in part else part.rsplit(" ", 1)[-1]] = part
+    return named
+
+
 def row_labels(rows: list[ClaimRow]) -> tuple[list[str], str]:
-    """Each row's label (claim, comparison, scope, and the parts of its setting that not every
-    row shares: what tells apart two rows of one claim made in different settings), and the
-    parts every row shares (the plot's title names them once)."""
-    parts = [row.setting_without_seeds.split(", ") for row in rows]
-    shared = [p for p in parts[0] if all(p in other for other in parts[1:])] if parts else []
-    labels = []
-    for row, own in zip(rows, parts, strict=True):
-        distinct = ", ".join(p for p in own if p not in shared)
-        labels.append(f"{row.claim.id}: {row.comparison}, {row.scope}"
-                      + (f" [{distinct}]" if distinct else ""))
+    """Each row's label, and the setting's parts every row shares (the plot's title names them
+    once). A label is the row's claim, comparison and scope; where rows of one claim,
+    comparison and scope come from different settings, each also names the parts of its
+    setting whose values differ among them (``[metaworld, steps=15000]``)."""
+    parts = [_setting_parts(row.setting_without_seeds) for row in rows]
+    groups: dict[tuple[str, str, str], list[int]] = {}
+    for i, row in enumerate(rows):
+        groups.setdefault((row.claim.id, row.comparison, row.scope), []).append(i)
+    suffixes = [""] * len(rows)
+    for members in groups.values():
+        if len(members) < 2:
+            continue
+        values: dict[str, set[str]] = {}
+        for i in members:
+            for name, part in parts[i].items():
+                values.setdefault(name, set()).add(part)
+        # the parts whose values differ; if that leaves two labels alike, also those that
+        # some of the settings have and others not (policy=gaussian against the default)
+        differing = {name for name, seen in values.items() if len(seen) > 1}
+        for extra in (set(), {name for name in values if any(name not in parts[i]
+                                                              for i in members)}):
+            shown = differing | extra
+            for i in members:
+                suffixes[i] = ", ".join(p for name, p in parts[i].items() if name in shown)
+            if len({suffixes[i] for i in members}) == len(members):
+                break
+    labels = [f"{row.claim.id}: {row.comparison}, {row.scope}" + (f" [{suffix}]" if suffix else "")
+              for row, suffix in zip(rows, suffixes, strict=True)]
+    shared = [p for name, p in parts[0].items() if all(other.get(name) == p for other in parts)] \
+        if parts else []
     return labels, ", ".join(shared)
 
 
@@ -100,8 +130,9 @@ def _counts_text(rows: list[ClaimRow]) -> str:
 
 
 def _settings(rows: list[ClaimRow]) -> list[str]:
-    """The distinct settings (seeds aside) the rows come from."""
-    seen = dict.fromkeys(row.setting_without_seeds for row in rows if row.effect is not None)
+    """The distinct heads of the rows' settings (suite, observations, profile: what comes
+    before their seeds); the forest plot's labels name the rest where it tells rows apart."""
+    seen = dict.fromkeys(row.setting.split(", seeds")[0] for row in rows if row.effect is not None)
     return list(seen)
 
 
@@ -110,7 +141,8 @@ def dashboard_markdown(rows: list[ClaimRow], forest: Path | None) -> str:
              f"{_counts_text(rows)}.", ""]
     if forest is not None:
         lines += [f"![Every claim row's effect and 95% interval]({forest.name})", ""]
-    lines += ["Settings: " + "; ".join(f"`{s}`" for s in _settings(rows)) + "."]
+    lines += ["Settings (suite, observations, profile): "
+              + "; ".join(f"`{s}`" for s in _settings(rows)) + "."]
     return "\n".join(lines)
 
 
