@@ -376,3 +376,22 @@ def test_forest_labels_name_the_setting_that_tells_two_rows_apart():
                             comparison="λ=1 vs λ=0.5",
                             setting_without_seeds="metaworld, policy=gaussian")
     assert row_labels([alone, row("metaworld")])[0][0] == "lambda: λ=1 vs λ=0.5, soccer"
+
+
+def test_a_run_logged_before_a_hyperparameter_existed_is_of_the_same_setting(tmp_path):
+    """An older run lacks ``eval_env`` and ``success_return`` (they joined later, at their
+    defaults); a newer run of the same sweep logs them at the profile's values: one setting,
+    not two columns, and the params read back at those values."""
+    from tracking.results import _profile_params
+
+    s = Store(tmp_path)
+    logged = _profile_params("metaworld", "quick", "state", "bc")
+    older = {name: value for name, value in logged.items()
+             if name not in ("eval_env", "success_return", "seed", "algo")}
+    s.add("metaworld", "soccer", "bc", 0, [30.0], profile="quick", **older)
+    s.add("metaworld", "soccer", "bc", 1, [40.0], profile="quick",
+          **{**older, "eval_env": logged["eval_env"], "success_return": logged["success_return"]})
+    runs = load_runs(s.client, ["sweep"]).results
+    assert len(runs) == 2 and runs[0].swept == runs[1].swept
+    assert {r.params["success_return"] for r in runs} == {logged["success_return"]}
+    assert {r.params["eval_env"] for r in runs} == {logged["eval_env"]}

@@ -97,7 +97,8 @@ def load_runs(client: MlflowClient, experiments: list[str]) -> LoadedRuns:
             loaded.results.append(RunResult(
                 run_id=run.info.run_id, suite=tags["suite"], task=tags["task"],
                 algo=tags["algo"], ablation=tags["ablation"], seed=int(tags.get(schema.SEED, -1)),
-                params=dict(run.data.params), swept=_swept(tags, run.data.params),
+                params=_with_defaults(tags, dict(run.data.params)),
+                swept=_swept(tags, run.data.params),
                 score=curve[-1][1], curve=curve, profile=tags.get(schema.PROFILE, ""),
                 sweep=tags[MLFLOW_PARENT_RUN_ID],
                 success_rule=tags.get(schema.SUCCESS_RULE, "")))
@@ -144,6 +145,15 @@ def _fixed_settings(runs: list[RunResult]) -> list[str]:
                    for r in runs)
 
     return [n for n in names if differs_within_an_algo(n) or off_profile(n)]
+
+
+def _with_defaults(tags: dict[str, str], params: dict[str, str]) -> dict[str, str]:
+    """A run's params, with those it did not log at its profile's values: a run logged before
+    a hyperparameter existed ran at what became its default (``eval_env``, ``success_return``,
+    ``bc_steps`` joined later), so it is not another setting than a newer run's."""
+    expected = _profile_params(tags["suite"], tags.get(schema.PROFILE, ""),
+                               params.get("obs", "state"), tags["algo"])
+    return {**(expected or {}), **params}
 
 
 def _swept(tags: dict[str, str], params: dict[str, str]) -> dict[str, str]:
