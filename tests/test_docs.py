@@ -21,8 +21,9 @@
     not a campaign file, and ``python PATH`` runs the page's own script, whose flags are not
     this project's. tests/test_extending.py writes those files and runs the page's commands.
 
-    Not checked, by nature: ``python -m pytest ...`` (pytest's command line, not this
-    project's), and an inline span with no option (``python -m preforl`` names a command).
+    Not checked, by nature: ``python -m pytest ...`` and ``python -m pip ...`` (their own
+    command lines, not this project's), and an inline span with no option (``python -m
+    preforl`` names a command).
 
 No subprocess: the parsers are imported and called, so this runs in seconds.
 """
@@ -318,7 +319,7 @@ def _preforl_parser() -> argparse.ArgumentParser:
 
 def _parser_for(tokens: tuple[str, ...]) -> tuple[argparse.ArgumentParser | None, list[str]]:
     """The parser of a ``python`` command line and the arguments it gets; None for pytest's
-    own command line (not this project's)."""
+    and pip's own command lines (not this project's)."""
     if re.fullmatch(r"(\$\{?\w+\}?/)?sweeps/run.py", tokens[1]):  # or $PREFORL/sweeps/run.py
         from sweeps.cli import parser
 
@@ -327,8 +328,8 @@ def _parser_for(tokens: tuple[str, ...]) -> tuple[argparse.ArgumentParser | None
         return _preforl_parser(), list(tokens[3:])
     if tokens[1] == "-m" and tokens[2].startswith("tracking."):
         return importlib.import_module(tokens[2]).parser(), list(tokens[3:])
-    if tokens[1] == "-m" and tokens[2] == "pytest":
-        return None, []
+    if tokens[1] == "-m" and tokens[2] in ("pytest", "pip"):
+        return None, []  # their own command lines, not this project's
     raise AssertionError("a python command this test does not know how to check; add its "
                          "parser to tests/test_docs.py")
 
