@@ -70,6 +70,10 @@ class CampaignSweep:
     argv: list[str]  # the sweep's options as sweeps/run.py takes them
     note: str
 
+    @property
+    def suite(self) -> str:
+        return self.argv[self.argv.index("--suite") + 1]
+
 
 @dataclass(frozen=True)
 class Campaign:

@@ -28,7 +28,6 @@ __all__ = ["CAMPAIGN_RESULTS", "TABLE_METRICS", "CampaignContext", "format_table
 
 # the campaign's report, where the quick profile's comparisons are made at scale
 CAMPAIGN_RESULTS = Path(__file__).resolve().parents[1] / "results" / "cpu" / "README.md"
-CAMPAIGN_FILE = Path(__file__).resolve().parent / "campaigns" / "cpu.toml"  # its campaign
 # the calibration sources of sweeps/estimate.py, as the first line names them
 _SOURCES = {"observed": "finished trials of their kind", "kin": "finished trials of kin kinds",
             "cached": "cached probes"}
@@ -156,11 +155,9 @@ def table_notes(rows: list[tuple[TrialSpec, dict[str, Any], Any]], suite: str) -
 
 def _campaign_suites() -> set[str]:
     """The suites campaign ``cpu`` (``CAMPAIGN_RESULTS``) has sweeps of."""
-    import tomllib
+    from sweeps.campaign import load_campaign
 
-    with CAMPAIGN_FILE.open("rb") as file:
-        return {sweep["suite"] for sweep in tomllib.load(file).get("sweep", [])
-                if "suite" in sweep}
+    return {sweep.suite for sweep in load_campaign("cpu").sweeps}
 
 
 def start_line(plan: SweepPlan, args: argparse.Namespace, cpus: int) -> str:

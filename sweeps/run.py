@@ -372,7 +372,7 @@ def _tune(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_dir: 
                     failure_config=tune.FailureConfig(max_failures=args.max_failures),
                     checkpoint_config=tune.CheckpointConfig(num_to_keep=2)))
         grid, restored = fit_through_memory_kills(tuner, restored_tuner, storage / name,
-                                                  retries=max(args.max_failures, 1))
+                                                  args.max_failures)
     results = [grid[i] for i in range(len(grid))]
     if resumed or restored:  # what a driver killed before lost, from Ray's storage
         callback.reconcile(results)

@@ -73,12 +73,14 @@ def killed_for_memory(error: BaseException) -> bool:
 
 
 def fit_through_memory_kills(tuner: Any, restore: Callable[[], Any], folder: Path,
-                             retries: int) -> tuple[Any, bool]:
+                             max_failures: int) -> tuple[Any, bool]:
     """``tuner.fit()``'s results, and whether they came from a restored tuner: a fit that a
     memory kill ends is resumed from the state Tune saved in ``folder`` (``restore()`` gives the
     restored tuner), the killed trial starting again from its last checkpoint, at most
-    ``retries`` times. Any other error, a kill before Tune saved its state and the kill after the
-    last retry end the sweep (``--resume`` continues it)."""
+    ``max(max_failures, 1)`` times (``--max-failures``). Any other error, a kill before Tune
+    saved its state and the kill after the last retry end the sweep (``--resume`` continues
+    it)."""
+    retries = max(max_failures, 1)
     restored, retry = False, 0
     while True:
         try:

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import importlib
 import inspect
 import io
@@ -260,6 +261,7 @@ def file_name(block: Block) -> str | None:
     return match.group(1) if match else None
 
 
+@functools.cache
 def _page_files(page: Path) -> set[str]:
     return {name for block in _split(page)[1] if (name := file_name(block))}
 

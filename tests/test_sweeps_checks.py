@@ -127,11 +127,11 @@ def test_a_memory_kill_resumes_the_sweep_from_tunes_state_and_other_errors_end_i
         return restores[-1]
 
     killed = FakeTuner(memory_kill())
-    assert fit_through_memory_kills(killed, restore, tmp_path, retries=2) == (["results"], True)
+    assert fit_through_memory_kills(killed, restore, tmp_path, max_failures=2) == (["results"], True)
     assert killed.fits == 1 and [t.fits for t in restores] == [1]
     assert "memory monitor killed a trial" in capsys.readouterr().err
     fine = FakeTuner()
-    assert fit_through_memory_kills(fine, restore, tmp_path, retries=2) == (["results"], False)
+    assert fit_through_memory_kills(fine, restore, tmp_path, max_failures=2) == (["results"], False)
     assert len(restores) == 1  # no kill, no restore
 
     def killed_again():
@@ -140,15 +140,15 @@ def test_a_memory_kill_resumes_the_sweep_from_tunes_state_and_other_errors_end_i
 
     restores.clear()
     with pytest.raises(RuntimeError):  # the kill after the last retry ends the sweep
-        fit_through_memory_kills(FakeTuner(memory_kill()), killed_again, tmp_path, retries=2)
+        fit_through_memory_kills(FakeTuner(memory_kill()), killed_again, tmp_path, max_failures=2)
     assert len(restores) == 2
     with pytest.raises(RuntimeError, match="other"):  # any other error ends it at once
-        fit_through_memory_kills(FakeTuner(RuntimeError("other")), restore, tmp_path, retries=2)
+        fit_through_memory_kills(FakeTuner(RuntimeError("other")), restore, tmp_path, max_failures=2)
     assert len(restores) == 2
     unsaved = tmp_path / "unsaved"
     unsaved.mkdir()
     with pytest.raises(RuntimeError):  # killed before Tune saved a state: nothing to resume
-        fit_through_memory_kills(FakeTuner(memory_kill()), restore, unsaved, retries=2)
+        fit_through_memory_kills(FakeTuner(memory_kill()), restore, unsaved, max_failures=2)
     assert len(restores) == 2
 
 

@@ -194,7 +194,7 @@ def tune_search(args: argparse.Namespace, plan: Any, storage: Path, report_dir: 
              else build_tuner(args, search, plan.experiment, storage, runnable, callback))
     started = time.time()
     results, _ = fit_through_memory_kills(tuner, restored_tuner, storage / plan.experiment,
-                                          retries=max(args.max_failures, 1))
+                                          args.max_failures)
     rows = []
     for result in results:  # a ResultGrid iterates through __getitem__
         if result.config is None or "group" not in result.config:
