@@ -11,9 +11,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from mlflow import MlflowClient
 
 from preforl.data.trajectories import Episode, TrajectoryDataset
+
+# The tests train tiny models, which a second torch thread does not speed up; on a shared
+# 2-core machine its idle OpenMP thread waits for a busy core instead, and a toy BC's 600 steps
+# took 20-30 s with two threads against 1.4-3 s with one (docs/benchmarks.md). The processes the
+# tests start (train commands, Ray's workers) inherit the variable; a sweep's trial still sets
+# its own threads to its CPUs.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+torch.set_num_threads(1)
 
 TOY_OBS, TOY_ACT = 6, 3
 ROOT = Path(__file__).resolve().parents[1]

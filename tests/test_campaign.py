@@ -306,6 +306,7 @@ def _trial_runs(uri: str, experiment: str) -> list:
     return [r for r in runs if "trial_key" in r.data.tags]
 
 
+@pytest.mark.slow  # four campaign runs, about 3 min on a loaded 2-core machine
 def test_a_killed_campaign_resumes_here_and_on_a_new_machine(tmp_path):
     """The first sweep runs alone (``--only first``); the campaign is SIGKILLed while the
     second runs, after its first trial ended. Here (store and Ray storage kept) ``--resume``

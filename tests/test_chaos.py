@@ -63,6 +63,7 @@ def chaos_sweep(undisturbed, tmp_path, faults, seed, datasets=None, allow_missed
     return run, result
 
 
+@pytest.mark.slow  # an undisturbed sweep and a chaos sweep, about 4 min on a loaded 2-core machine
 def test_one_fault_of_each_kind_leaves_the_record_of_the_undisturbed_sweep(undisturbed,
                                                                            tmp_path):
     started = time.time()

@@ -28,6 +28,7 @@ def two_nodes(tmp_path, monkeypatch):
     cluster.shutdown()
 
 
+@pytest.mark.slow  # a two-node cluster started for one sweep
 def test_trials_run_on_both_nodes_with_their_gpu_share(two_nodes, tmp_path):
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     assert main([*TINY, "--algos", "preforl,bc", "--seeds", "2", "--address", two_nodes.address,

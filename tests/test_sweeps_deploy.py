@@ -96,6 +96,7 @@ def assert_runs_hold_every_reported_metric(uri, tmp_path, trials=2):
     return kids
 
 
+@pytest.mark.slow  # ray start head and node, an mlflow server; test_sweeps_server keeps the server
 def test_sweep_on_a_ray_cluster_with_a_tracking_server(cluster, mlflow_server, start_sweep,  # noqa: F811
                                                        tmp_path):
     started = time.perf_counter()
