@@ -8,33 +8,39 @@ row's two sides. A decided row, or one with no verdict possible (ceiling, floor,
 adds nothing. Each added trial's run is tagged with its round and the claims that asked for it
 (``tracking.schema.ROUND``, ``ASKED_BY``); its Ray state is the round's own
 (``SweepPlan.state_name``), its runs go to the sweep's MLflow experiment, so the sweep's report
-reads every round.
+reads every round. At the end the sweep prints what its rounds cost against a fixed design that
+runs every setting at ``--max-seeds`` (``design_cost``).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import os
 from collections import defaultdict
 from collections.abc import Callable, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from preforl.errors import ConfigError
 from preforl.suites import Suite
+from sweeps.estimate import hours_text
 from sweeps.space import DEFAULT_SEEDS, TrialSpec
 from tracking import schema
 from tracking.archive import finished_trials
 from tracking.inference.claims import same_value
 from tracking.inference.sequential import SequentialRow, schedule, sequential_verdicts
-from tracking.mlflow_logger import make_client, param_text
+from tracking.mlflow_logger import experiment_id, make_client, param_text, search_all_runs
 from tracking.results import load_runs
 
 if TYPE_CHECKING:
+    from mlflow import MlflowClient
+
     from sweeps.plan import SweepPlan
 
-__all__ = ["added_trials", "looks_of", "run_rounds", "sequential_table", "write_sequential_csv"]
+__all__ = ["DesignCost", "added_trials", "design_cost", "looks_of", "run_rounds", "sequential_table",
+           "write_design_csv", "write_sequential_csv"]
 
 TuneRound = Callable[[argparse.Namespace, "SweepPlan"], int]  # run.py's _tune for a round
 
@@ -76,7 +82,67 @@ def run_rounds(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_
     rows = sequential_verdicts(load_runs(client, [plan.experiment]).results, looks)
     print(sequential_table(rows))
     write_sequential_csv(rows, report_dir / "sequential.csv")
+    parallel = max(1, (args.num_cpus or os.cpu_count() or 1) // (args.cpus_per_trial
+                                                                  + args.eval_workers))
+    cost = design_cost(client, plan, looks)
+    print(cost.summary(parallel))
+    write_design_csv(cost, parallel, report_dir / "design.csv")
     return 0
+
+
+@dataclass(frozen=True)
+class DesignCost:
+    """What a sweep's rounds ran against a fixed design of every setting at the last look."""
+
+    looks: tuple[int, ...]
+    trials: int  # the sweep's finished trials, every round
+    trial_s: float  # their trial time: each run's MLflow start to end, summed
+    fixed_trials: int  # the fixed design's: every trial of the plan at --max-seeds
+    fixed_trial_s: float  # the finished trials' time, plus each other at its kind's mean
+
+    def summary(self, parallel: int) -> str:
+        saved = self.fixed_trials - self.trials
+        return (f"--until-decided (looks at {', '.join(map(str, self.looks))} seeds) ran "
+                f"{self.trials} trials, {hours_text(self.trial_s)} of trial time "
+                f"({hours_text(self.trial_s / parallel)} at {parallel} at a time); a fixed design "
+                f"of {self.looks[-1]} seeds a setting runs {self.fixed_trials}, about "
+                f"{hours_text(self.fixed_trial_s)} ({hours_text(self.fixed_trial_s / parallel)}): "
+                f"{saved} trials saved")
+
+
+def design_cost(client: MlflowClient, plan: SweepPlan, looks: Sequence[int]) -> DesignCost:
+    """``DesignCost`` of the sweep's finished trials (restored ones keep their times); a trial
+    the rounds did not run is counted at the mean time of the finished trials of its task and
+    algorithm (of all of them where its kind has none)."""
+    seconds: dict[str, float] = {}
+    kinds: dict[tuple[str, str], list[float]] = defaultdict(list)
+    for run in search_all_runs(client, [experiment_id(client, plan.experiment)]):
+        tags, info = run.data.tags, run.info
+        if info.status != "FINISHED" or schema.TRIAL_KEY not in tags or info.end_time is None:
+            continue
+        took = (info.end_time - info.start_time) / 1000
+        seconds[tags[schema.TRIAL_KEY]] = took
+        kinds[tags["task"], tags["algo"]].append(took)
+    overall = sum(seconds.values()) / len(seconds) if seconds else 0.0
+    fixed = sum(seconds.get(t.key) or _mean(kinds.get((t.task, t.algo)), overall)
+                for t in plan.most)
+    return DesignCost(tuple(looks), len(seconds), sum(seconds.values()), len(plan.most), fixed)
+
+
+def write_design_csv(cost: DesignCost, parallel: int, path: Path) -> Path:
+    with path.open("w", newline="") as file:
+        writer = csv.writer(file, lineterminator="\n")
+        writer.writerow(["design", "trials", "trial_hours", "wall_hours", "parallel"])
+        for name, trials, trial_s in (
+                (f"until-decided, looks {' '.join(map(str, cost.looks))}", cost.trials, cost.trial_s),
+                (f"fixed, {cost.looks[-1]} seeds", cost.fixed_trials, cost.fixed_trial_s)):
+            writer.writerow([name, trials, repr(trial_s / 3600), repr(trial_s / 3600 / parallel),
+                             parallel])
+    return path
+
+
+def _mean(values: list[float] | None, default: float) -> float:
+    return sum(values) / len(values) if values else default
 
 
 def added_trials(suite: Suite, candidates: Sequence[TrialSpec], rows: Sequence[SequentialRow],

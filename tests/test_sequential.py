@@ -161,3 +161,16 @@ def test_until_decided_adds_one_round_and_stops_there(local_ray, tmp_path, capsy
              if r["scope"] == "button-press"]
     assert (row["look"], row["seeds"], row["verdict"], row["open"]) == ("2", "3", "reproduced", "0")
     assert float(row["effect"]) == pytest.approx(11.0)
+    # what the rounds cost: 6 trials against a fixed 5-seed design's 10, whose 4 trials not
+    # run count at the mean time of their algorithm's finished ones
+    took = {algo: [(r.info.end_time - r.info.start_time) / 3.6e6 for r in finished
+                   if r.data.tags["algo"] == algo] for algo in ("preforl", "bc")}
+    ran = sum(map(sum, took.values()))
+    fixed = ran + sum(2 * sum(t) / len(t) for t in took.values())
+    design = list(csv.DictReader(open(tmp_path / "report" / "design.csv")))
+    assert [(d["design"], d["trials"], d["parallel"]) for d in design] == [
+        ("until-decided, looks 2 3 4 5", "6", "2"), ("fixed, 5 seeds", "10", "2")]
+    assert float(design[0]["trial_hours"]) == pytest.approx(ran)
+    assert float(design[1]["trial_hours"]) == pytest.approx(fixed)
+    assert float(design[1]["wall_hours"]) == pytest.approx(fixed / 2)
+    assert "ran 6 trials" in out and "runs 10" in out and "4 trials saved" in out
