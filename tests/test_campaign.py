@@ -267,7 +267,10 @@ def _stops_its_driver(config):
     tune.report({"step": 2})
 
 
-@pytest.mark.parametrize("interrupt", [False, True], ids=["finished", "interrupted"])
+# "finished" is slow: the default run keeps its two paths in test_search_runs' ASHA sweep (trials
+# ended by the stopper, exit 0) and test_sweeps' failing trial (exit 1)
+@pytest.mark.parametrize("interrupt", [pytest.param(False, marks=pytest.mark.slow), True],
+                         ids=["finished", "interrupted"])
 def test_a_sweep_stopped_before_its_trials_ended_is_not_finished(local_ray, tmp_path, interrupt,
                                                                 capsys):
     """Tune returns normally after Ctrl-C. ``sweep_exit_code``, the one exit code of grids

@@ -122,7 +122,8 @@ def constructed_score_trainable(trial):
     tune.report({"step": 1, "history": [{"step": 1, schema.SCORE: score}]})
 
 
-@pytest.mark.parametrize("crash", [False, True], ids=["straight", "resumed"])
+@pytest.mark.parametrize("crash", [  # the resumed one runs the straight one's checks too: slow
+    pytest.param(False, marks=pytest.mark.slow), True], ids=["straight", "resumed"])
 def test_until_decided_adds_one_round_and_stops_there(local_ray, tmp_path, capsys, crash):
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     storage = tmp_path / "ray"
