@@ -45,7 +45,7 @@ from preforl.trainer import Trainer
 from sweeps.plan import SweepPlan
 
 __all__ = ["Calibration", "Estimate", "NotCalibrated", "calibrate", "estimate_plans", "hours_text",
-           "record_trial"]
+           "record_trial", "trials_at_a_time"]
 
 TRIAL_START_S = 10.0  # an allowance for a trial's start: Ray worker, imports, dataset load
 _PROBE_STEPS = 20  # env steps timed per calibration episode
@@ -224,14 +224,19 @@ class Estimate:
                    if probes and self.max_load > cpus else ""))
 
 
+def trials_at_a_time(num_cpus: int | None, cpus_per_trial: int, eval_workers: int) -> int:
+    """How many trials run at once on ``num_cpus`` CPUs (default: this machine's)."""
+    cpus = num_cpus or os.cpu_count() or 1
+    return max(1, cpus // (cpus_per_trial + eval_workers))
+
+
 def estimate_plans(plans: Sequence[SweepPlan], *, cpus_per_trial: int, eval_workers: int,
                    num_cpus: int | None, measure: bool = True) -> Estimate:
     """The plans' wall time on ``num_cpus`` CPUs (default: this machine's); not ``measure``:
     ``NotCalibrated`` where a trial kind would need a probe (``calibrate``)."""
-    cpus = num_cpus or os.cpu_count() or 1
     threads = cpus_per_trial + eval_workers
-    estimate = Estimate(trials=0, parallel=max(1, cpus // threads), train_s=0.0, eval_s=0.0,
-                        start_s=0.0, sources={})
+    estimate = Estimate(trials=0, parallel=trials_at_a_time(num_cpus, cpus_per_trial, eval_workers),
+                        train_s=0.0, eval_s=0.0, start_s=0.0, sources={})
     for plan in plans:
         for trial in plan.trials:
             config = trial.config(plan.suite)

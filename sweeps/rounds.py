@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import os
 from collections import defaultdict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
@@ -25,7 +24,7 @@ from typing import TYPE_CHECKING
 
 from preforl.errors import ConfigError
 from preforl.suites import Suite
-from sweeps.estimate import hours_text
+from sweeps.estimate import hours_text, trials_at_a_time
 from sweeps.space import DEFAULT_SEEDS, TrialSpec
 from tracking import schema
 from tracking.archive import finished_trials
@@ -82,8 +81,7 @@ def run_rounds(args: argparse.Namespace, plan: SweepPlan, storage: Path, report_
     rows = sequential_verdicts(load_runs(client, [plan.experiment]).results, looks)
     print(sequential_table(rows))
     write_sequential_csv(rows, report_dir / "sequential.csv")
-    parallel = max(1, (args.num_cpus or os.cpu_count() or 1) // (args.cpus_per_trial
-                                                                  + args.eval_workers))
+    parallel = trials_at_a_time(args.num_cpus, args.cpus_per_trial, args.eval_workers)
     cost = design_cost(client, plan, looks)
     print(cost.summary(parallel))
     write_design_csv(cost, parallel, report_dir / "design.csv")
@@ -124,7 +122,7 @@ def design_cost(client: MlflowClient, plan: SweepPlan, looks: Sequence[int]) -> 
         seconds[tags[schema.TRIAL_KEY]] = took
         kinds[tags["task"], tags["algo"]].append(took)
     overall = sum(seconds.values()) / len(seconds) if seconds else 0.0
-    fixed = sum(seconds.get(t.key) or _mean(kinds.get((t.task, t.algo)), overall)
+    fixed = sum(seconds[t.key] if t.key in seconds else _mean(kinds.get((t.task, t.algo)), overall)
                 for t in plan.most)
     return DesignCost(tuple(looks), len(seconds), sum(seconds.values()), len(plan.most), fixed)
 
